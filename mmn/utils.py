@@ -1,0 +1,122 @@
+"""Small shared helpers: atomic writes, progress bars, seeding, the data root, open3d import."""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Iterable, Iterator
+
+import numpy as np
+
+from .errors import DependencyError, MissingFileError
+
+
+# --------------------------------------------------------------------------------------- writing
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; on success rename it to ``path`` (never half-written).
+
+    The temporary name keeps the file's extension (``suffix``) so that writers which infer the format
+    from the name (``cv2.imwrite``, ``np.save``) still work.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    suffix = path.suffix if suffix is None else suffix
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".tmp" + suffix, dir=path.parent)
+    os.close(fd)
+    tmp = Path(tmp)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+
+
+def write_json_atomic(path: str | os.PathLike, obj: Any, indent: int = 1) -> None:
+    write_text_atomic(path, json.dumps(obj, indent=indent, default=_json_default) + "\n")
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def read_json(path: str | os.PathLike) -> Any:
+    path = Path(path)
+    if not path.exists():
+        raise MissingFileError("file not found", path)
+    from .errors import DataFormatError
+
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise DataFormatError(f"not valid JSON ({e})", path) from e
+
+
+# -------------------------------------------------------------------------------------- progress
+def progress(iterable: Iterable | None = None, desc: str | None = None, total: int | None = None,
+             disable: bool | None = None, **kwargs):
+    """A ``tqdm.auto`` progress bar (a widget in Jupyter, text in a terminal).
+
+    ``MMN_PROGRESS=0`` turns bars off (useful in logs).
+    """
+    from tqdm.auto import tqdm
+
+    if disable is None:
+        disable = os.environ.get("MMN_PROGRESS", "1") == "0"
+    return tqdm(iterable, desc=desc, total=total, disable=disable, dynamic_ncols=True, **kwargs)
+
+
+# --------------------------------------------------------------------------------------- seeding
+def derive_seed(seed: int, *keys: Any) -> int:
+    """A 63-bit seed derived deterministically from ``seed`` and any keys (names, indices)."""
+    h = hashlib.blake2b(repr((int(seed),) + tuple(keys)).encode(), digest_size=8)
+    return int.from_bytes(h.digest(), "little") >> 1
+
+
+def rng(seed: int, *keys: Any) -> np.random.Generator:
+    """A numpy Generator for one named random step: ``rng(seed, "trees", run_index)``."""
+    return np.random.default_rng(derive_seed(seed, *keys))
+
+
+# ----------------------------------------------------------------------------------------- paths
+def data_root() -> Path:
+    """Where generated worlds live: ``$MMN_DATA_ROOT``, else ``~/.cache/mmn``."""
+    return Path(os.environ.get("MMN_DATA_ROOT", Path.home() / ".cache" / "mmn")).expanduser()
+
+
+def repo_data_dir() -> Path:
+    """The repository's committed ``data/`` folder (fixtures, the shipped checkpoint)."""
+    return Path(__file__).resolve().parent.parent / "data"
+
+
+# ---------------------------------------------------------------------------------------- open3d
+def import_open3d():
+    """Import open3d, or explain the usual fix when its system library is missing."""
+    try:
+        import open3d as o3d  # noqa: F401
+    except ImportError as e:  # pragma: no cover - depends on the machine
+        msg = str(e)
+        hint = ""
+        if "libusb" in msg:
+            hint = (" open3d needs the system library libusb-1.0: on Debian/Ubuntu run "
+                    "'sudo apt-get install -y libusb-1.0-0'.")
+        elif "No module named" in msg:
+            hint = " Install it with 'pip install open3d-cpu' (or 'open3d'; never both)."
+        raise DependencyError(f"cannot import open3d ({msg}).{hint}") from e
+    return o3d
