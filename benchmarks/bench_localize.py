@@ -1,0 +1,132 @@
+"""Localisation time per frame and success rate of the PnP estimators on synthetic frames.
+
+    python benchmarks/bench_localize.py            # ~4 minutes on 2 cores
+    python benchmarks/bench_localize.py --quick    # ~1 minute, fewer frames
+
+Three parts, all on synthetic data with a known camera pose (``mmn.localize.synthetic_*``):
+
+1. Outlier ratio sweep (500 correspondences, correct 2D keypoints paired with wrong 3D points):
+   the paper's EPnP-RANSAC at several iteration budgets vs MAGSAC (USAC + P3P + LO + LM).
+2. Query frames mimicking the real setting — 300 patches, a 1000-volume submap database, 60 % of
+   the patches matchable, simulated descriptors with recall@1/5/10 ~ 0.13/0.33/0.43 — for
+   K in {1, 3, 5, 10}: time per frame and success at (10 m, 45 deg) per estimator and protocol.
+3. Chance consensus: inlier counts of the best pose when no correspondence is correct (random
+   protocol), the number a ``min_inliers`` rejection threshold has to beat.
+
+The descriptors are simulated, so the success rates say how the estimators cope with a given
+share of correct candidates, not how well the network retrieves.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from mmn import localize as L
+from mmn.utils import progress
+
+
+def outlier_sweep(frames: int, quick: bool) -> None:
+    print("\n## 1. Outlier ratio sweep (500 correspondences, success = within 0.5 m / 2 deg)\n")
+    configs = [("epnp", {"iterations": 5000}), ("epnp", {"iterations": 20000}),
+               ("epnp", {"iterations": 100_000}), ("magsac", {})]
+    ratios = (0.0, 0.5, 0.75, 0.9, 0.95)
+    print("| estimator | iterations | " + " | ".join(f"{int(100 * r)} % out" for r in ratios) + " |")
+    print("|---|---:|" + "---:|" * len(ratios))
+    for est, opts in configs:
+        cells = []
+        for ratio in ratios:
+            n_frames = frames
+            if est == "epnp" and opts["iterations"] >= 20000 and ratio < 0.9:
+                cells.append("–")  # the 5000 budget already succeeds there
+                continue
+            if est == "epnp" and opts["iterations"] >= 100_000:
+                n_frames = 2 if quick else 4  # ~5 s a frame
+            ok, times = 0, []
+            for i in progress(range(n_frames), desc=f"{est} {opts} {ratio}", leave=False):
+                p2, p3, T, _ = L.synthetic_correspondences(500, ratio, seed=0, key=i)
+                res = L.estimate_pose(p2, p3, L.SYNTHETIC_K, est, seed=i, **opts)
+                times.append(res.time_s)
+                if res.success:
+                    err = L.pose_errors(res.T_world_camera(), T)
+                    ok += bool(err["t_m"] < 0.5 and err["r_deg"] < 2.0)
+            cells.append(f"{ok}/{n_frames}, {1000 * np.median(times):.0f} ms")
+        iters = opts.get("iterations", L.ESTIMATORS[est]["iterations"])
+        print(f"| {est} | {iters} | " + " | ".join(cells) + " |")
+    print("\nIterations needed for 99 % confidence: "
+          + ", ".join(f"{int(100 * r)} % out: 5-pt {L.ransac_iterations_needed(1 - r, 5):.3g} / "
+                      f"3-pt {L.ransac_iterations_needed(1 - r, 3):.3g}" for r in ratios[1:]))
+
+
+def query_sweep(frames: int) -> None:
+    print(f"\n## 2. Synthetic query frames ({frames} per cell; 300 patches, 1000 volumes)\n")
+    queries = [L.synthetic_query(seed=0, key=i) for i in range(frames)]
+    rec = np.mean([[q.recall[k] for k in (1, 3, 5, 10)] for q in queries], axis=0)
+    print("simulated recall@1/3/5/10 of matchable patches: " + " / ".join(f"{r:.2f}" for r in rec))
+    print("\n| estimator | protocol | K | candidates | correct % | success (10 m, 45 deg) | "
+          "success (2 m, 5 deg) | median time/frame | mean time/frame |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
+    cases = [("magsac", "honest", {}), ("magsac", "honest", {"sampler": "prosac"}),
+             ("epnp", "honest", {}), ("magsac", "paper", {}), ("epnp", "paper", {}),
+             ("magsac", "oracle", {}), ("magsac", "random", {})]
+    for est, protocol, opts in cases:
+        for k in (1, 3, 5, 10):
+            if protocol in ("oracle",) and k != 5:
+                continue  # independent of K
+            recs, cands, correct = [], [], []
+            for i, q in enumerate(progress(queries, desc=f"{est} {protocol} K={k}", leave=False)):
+                c = L.build_correspondences(protocol, q.topk_idx, q.topk_dist, q.kp2d, q.kp3d,
+                                            q.gt_pairs, k=k, key=i)
+                cands.append(len(c))
+                correct.append(c.num_correct or 0)
+                recs.append(L.localize_frame(c, q.K, est, T_world_camera_true=q.T_world_camera,
+                                             seed=i, **opts))
+            s = L.summarize(recs)
+            strict = next(g for g in s["gates"] if g["t_m"] == 2.0)
+            name = est + (f" ({opts['sampler']})" if opts else "")
+            kk = "all" if protocol == "oracle" else k
+            med = f"{1000 * s['median_time_s']:.0f} ms" if s["median_time_s"] is not None else "–"
+            mean = f"{1000 * s['mean_time_s']:.0f} ms" if s["mean_time_s"] is not None else "–"
+            pct = 100 * sum(correct) / max(1, sum(cands))
+            skipped = f" ({s['skipped']} skipped)" if s["skipped"] else ""
+            print(f"| {name} | {protocol} | {kk} | {np.mean(cands):.0f} | {pct:.1f} | "
+                  f"{s['successes']}/{s['frames']}{skipped} | {strict['successes']}/{s['frames']} | "
+                  f"{med} | {mean} |")
+
+
+def chance_consensus(frames: int) -> None:
+    print(f"\n## 3. Chance consensus: inliers of the best pose with no correct match "
+          f"(random protocol, MAGSAC, {frames} frames)\n")
+    print("| K | candidates | inliers: median | max | success |")
+    print("|---:|---:|---:|---:|---:|")
+    for k in (1, 5, 10):
+        inl, ok = [], 0
+        for i in progress(range(frames), desc=f"chance K={k}", leave=False):
+            q = L.synthetic_query(seed=1, key=i)
+            c = L.build_correspondences("random", None, None, q.kp2d, q.kp3d, q.gt_pairs, k=k, key=i)
+            r = L.localize_frame(c, q.K, "magsac", T_world_camera_true=q.T_world_camera, seed=i)
+            inl.append(r.num_inliers)
+            ok += r.success()
+        print(f"| {k} | {300 * k} | {np.median(inl):.0f} | {max(inl)} | {ok}/{frames} |")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="fewer frames (about a minute)")
+    ap.add_argument("--frames", type=int, default=None, help="frames per cell")
+    args = ap.parse_args()
+    frames = args.frames or (5 if args.quick else 20)
+    import cv2
+
+    print(f"# bench_localize (OpenCV {cv2.__version__}, {cv2.getNumThreads()} OpenCV threads)")
+    t0 = time.perf_counter()
+    outlier_sweep(max(3, frames // 2), args.quick)
+    query_sweep(frames)
+    chance_consensus(frames)
+    print(f"\ntotal {time.perf_counter() - t0:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
