@@ -583,3 +583,101 @@ def main(argv=None, prog=None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
+
+
+# ==================================================================================== figures
+def plot_scan(scan: np.ndarray, ax=None, title: str | None = None):
+    """One push-broom scan in the laser's own x-y plane, coloured by reflectance."""
+    import matplotlib.pyplot as plt
+
+    ax = ax or plt.subplots(figsize=(5, 5))[1]
+    sc = ax.scatter(scan[:, 1], scan[:, 0], c=scan[:, 2], s=3, cmap="viridis")
+    ax.plot([0], [0], "r^", ms=8, label="laser")
+    ax.set_xlabel("laser y (m)")
+    ax.set_ylabel("laser x (m)  (points down on the RobotCar)")
+    ax.set_aspect("equal")
+    ax.invert_yaxis()
+    ax.set_title(title or f"one scan: {len(scan)} returns")
+    plt.colorbar(sc, ax=ax, label="reflectance", shrink=0.8)
+    ax.legend(loc="lower right")
+    return ax
+
+
+def plot_map_top_view(lidar_map: LidarMap, ax=None, max_points_per_submap: int = 20000, seed: int = 0,
+                      title: str | None = None):
+    """The reconstructed map seen from above, one colour per submap (the paper's Fig. 3)."""
+    import matplotlib.pyplot as plt
+
+    ax = ax or plt.subplots(figsize=(8, 8))[1]
+    cmap = plt.get_cmap("tab20")
+    g = rng(seed, "plot-map")
+    for i, entry in enumerate(lidar_map.submaps):
+        sm = lidar_map.load_submap(i, ground=False)
+        pts = sm.points.astype(np.float64)
+        if len(pts) > max_points_per_submap:
+            pts = pts[g.choice(len(pts), max_points_per_submap, replace=False)]
+        world = pts @ sm.origin[:3, :3].T + sm.origin[:3, 3]
+        ax.scatter(world[:, 1], world[:, 0], s=0.2, color=cmap(i % 20), rasterized=True)
+        ax.annotate(str(i), (sm.origin[1, 3], sm.origin[0, 3]), fontsize=8, weight="bold")
+    ax.set_xlabel("easting (m)")
+    ax.set_ylabel("northing (m)")
+    ax.set_aspect("equal")
+    ax.set_title(title or f"{lidar_map.run}: {len(lidar_map)} submaps of "
+                          f"{lidar_map.index['submap_length_m']:.0f} m")
+    return ax
+
+
+def _level_coords(sm: Submap, pts: np.ndarray) -> np.ndarray:
+    return pts.astype(np.float64) @ _level_frame(sm.up).T
+
+
+def plot_ground_removal(sm: Submap, ground_mask: np.ndarray | None = None, max_points: int = 60000,
+                        seed: int = 0, axes=None):
+    """A submap before and after ground removal: side view (height) and top view."""
+    import matplotlib.pyplot as plt
+
+    if axes is None:
+        _, axes = plt.subplots(1, 2, figsize=(13, 4.5))
+    pts = sm.all_points
+    if ground_mask is None:
+        ground_mask = np.zeros(len(pts), bool)
+        ground_mask[len(sm.points):] = True
+    g = rng(seed, "plot-ground")
+    sel = g.choice(len(pts), min(max_points, len(pts)), replace=False)
+    q = _level_coords(sm, pts[sel])
+    gm = ground_mask[sel]
+    for ax, (i, j, label) in zip(axes, [(0, 2, "height (m)"), (0, 1, "horizontal b (m)")]):
+        ax.scatter(q[gm, i], q[gm, j], s=0.3, c="tab:brown", label="removed (ground)", rasterized=True)
+        ax.scatter(q[~gm, i], q[~gm, j], s=0.3, c="tab:blue", label="kept", rasterized=True)
+        ax.set_xlabel("horizontal a (m)")
+        ax.set_ylabel(label)
+        ax.legend(markerscale=20, loc="upper right")
+    axes[0].set_title("side view")
+    axes[1].set_title("top view")
+    axes[1].set_aspect("equal")
+    return axes
+
+
+def project_submap(sm: Submap, T_submap_camera: np.ndarray, model, image_size):
+    """Project the submap's points into a camera -> (uv (N,2), depth (N,)) of the visible ones."""
+    pc = (sm.all_points.astype(np.float64) - T_submap_camera[:3, 3]) @ T_submap_camera[:3, :3]
+    uv, z, vis = model.project(pc, image_size)
+    return uv[vis], z[vis]
+
+
+def plot_projection(image: np.ndarray, uv: np.ndarray, depth: np.ndarray, ax=None, max_depth: float = 30.0,
+                    title: str | None = None):
+    """Lidar points drawn over the undistorted image, coloured by depth."""
+    import matplotlib.pyplot as plt
+
+    ax = ax or plt.subplots(figsize=(6, 6))[1]
+    ax.imshow(image)
+    order = np.argsort(-depth)
+    sc = ax.scatter(uv[order, 0], uv[order, 1], c=np.minimum(depth[order], max_depth), s=0.3,
+                    cmap="turbo_r", vmin=0, vmax=max_depth)
+    plt.colorbar(sc, ax=ax, label="depth (m)", shrink=0.8)
+    ax.set_xlim(0, image.shape[1])
+    ax.set_ylim(image.shape[0], 0)
+    ax.axis("off")
+    ax.set_title(title or "lidar map projected into the image")
+    return ax
