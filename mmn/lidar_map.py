@@ -534,6 +534,47 @@ def surface_errors(submap: Submap, truth, include_ground: bool = True) -> np.nda
     return np.asarray(truth.surface_distance(world))
 
 
+def ground_removal_report(lidar_map: LidarMap, config: MapConfig | None = None) -> dict:
+    """Precision/recall of a ground-removal method over every submap, against the true classes.
+
+    The method of ``config`` (default: the map's own) is re-run on each submap's full cloud, so the
+    paper's plane and the default grid can be compared on the same points.
+    """
+    cfg = config or MapConfig(**lidar_map.index["config"])
+    tp = removed = truth = 0
+    for i in range(len(lidar_map)):
+        sm = lidar_map.load_submap(i)
+        labels = np.concatenate([sm.labels, sm.ground_labels])
+        if (labels == classes.UNKNOWN).any():
+            raise MissingFileError("no ground-truth classes in this map (real data?)", lidar_map.path)
+        mask = remove_ground(sm.all_points, sm.up, cfg, seed_key=(lidar_map.run, i))
+        is_g = classes.is_ground(labels)
+        tp += int((mask & is_g).sum())
+        removed += int(mask.sum())
+        truth += int(is_g.sum())
+    return {"method": cfg.ground, "precision": tp / max(removed, 1), "recall": tp / max(truth, 1),
+            "removed": removed, "true_ground": truth}
+
+
+def surface_error_report(lidar_map: LidarMap, truth) -> dict:
+    """Distances of map points to the true surfaces, with the INS poses and with the true poses."""
+    d_ins, d_true = [], []
+    for i in range(len(lidar_map)):
+        sm = lidar_map.load_submap(i)
+        d_ins.append(surface_errors(sm, truth))
+        if sm.true_points is not None:
+            pts = np.concatenate([sm.true_points, sm.ground_true_points]).astype(np.float64)
+            d_true.append(np.asarray(truth.surface_distance(pts @ sm.origin_true[:3, :3].T
+                                                            + sm.origin_true[:3, 3])))
+    out = {}
+    for name, d in (("ins", d_ins), ("true", d_true)):
+        if d:
+            d = np.concatenate(d)
+            out[name] = {"median_m": float(np.median(d)), "p95_m": float(np.percentile(d, 95)),
+                         "points": int(len(d))}
+    return out
+
+
 # ========================================================================================== CLI
 def _runs_of(path: Path) -> list[tuple[Path, Path | None]]:
     if (path / "world.json").exists():

@@ -114,6 +114,8 @@ def repo_data_dir() -> Path:
 # ---------------------------------------------------------------------------------------- open3d
 def import_open3d():
     """Import open3d, or explain the usual fix when its system library is missing."""
+    # The kit draws with matplotlib; open3d's web visualiser only prints banners in Jupyter.
+    os.environ.setdefault("OPEN3D_DISABLE_WEB_VISUALIZER", "true")
     try:
         import open3d as o3d  # noqa: F401
     except ImportError as e:  # pragma: no cover - depends on the machine
