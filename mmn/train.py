@@ -1,0 +1,1087 @@
+"""Training 2D3D-MatchNet (paper Sec. V-A): ``python -m mmn train`` or ``mmn.train.train(config)``.
+
+One process on CPU or GPU, or data-parallel through ``torchrun`` (gloo on CPU, nccl with CUDA):
+
+    python -m mmn train --data DATASET_DIR --preset cpu --out runs/cpu
+    torchrun --nproc_per_node 4 -m mmn.train --data DATASET_DIR --preset paper --out runs/paper
+
+What a step does: a batch of triplets (anchor patch, positive volume, negative volume) from
+``mmn.dataset.TripletDataset``; volume augmentation as in the authors' code (a random rotation about
+the vertical z axis in [0, 2 pi) and Gaussian jitter sigma = 1 cm clipped at 5 cm, batch-level torch
+ops, seeded); the soft-margin triplet loss (alpha = 5) on L2 descriptors, with the sampled or, with
+``--hard-negatives``, the in-batch hardest negatives; Adam (beta 0.9, 0.999). After every
+``--val-every`` epochs: recall@1 and @5 of each validation patch among all volumes of its submap
+(``mmn.retrieval.recall_at_k``), with chance beside it.
+
+Run folder (``--out``)::
+
+    config.json        the resolved training and model configuration and the command
+    log.jsonl          one JSON record per step ("kind": "step") and per epoch ("kind": "epoch")
+    loss_curve.png     training loss and validation recall per epoch
+    last.pt, best.pt   checkpoints (best = highest validation recall@5, then recall@1)
+    metrics.json       the final and best metrics
+    replicas.json      (data-parallel runs) every rank's parameter hash at the end: they must agree
+
+Checkpoints hold only tensors and plain containers (``torch.load(..., weights_only=True)``): model
+state, model config (dict), training config, metrics, command, seed, epoch, step, optimizer state, RNG
+states and the loss history. ``--resume`` continues from ``last.pt`` and gives bitwise the same
+parameters as an uninterrupted run, because everything random in a step is seeded from
+(seed, step, rank) and each epoch's order and negatives from (seed, epoch).
+
+``--data synthetic:N`` trains on a small built-in, learnable synthetic triplet set (:class:`SyntheticTriplets`:
+3D primitives -- walls with an edge, corners, poles, blobs, ledges -- and a ray-cast rendering of the
+same primitive as the patch), for smoke tests and benchmarks without a generated world.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import random
+import shlex
+import sys
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.utils.data import DataLoader, DistributedSampler
+
+from . import network
+from .errors import CheckpointError, ConfigError, DependencyError, MissingFileError, MMNWarning
+from .network import MatchNet, ModelConfig
+from .retrieval import chance_recall_at_k, recall_at_k
+from .utils import atomic_path, derive_seed, progress, rng, write_json_atomic, write_text_atomic
+
+CHECKPOINT_FORMAT = "mmn-matchnet-checkpoint/1"
+PAPER_LEARNING_RATE = 6e-5
+
+# Optimisation defaults per model preset. The paper: batch 64, Adam 6e-5, 20 epochs (authors' code).
+# cpu / tiny start from scratch, where 6e-5 learns too slowly: their rates were chosen by measurement
+# (recall after a fixed number of steps on the synthetic set, see the report of issue 4).
+TRAIN_PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {"batch_size": 64, "lr": PAPER_LEARNING_RATE, "epochs": 20},
+    "cpu": {"batch_size": 32, "lr": 3e-4, "epochs": 10},
+    "tiny": {"batch_size": 32, "lr": 1e-3, "epochs": 3},
+}
+
+STEP_COLUMNS = ("step", "epoch", "loss", "d_pos", "d_neg", "data_s", "step_s", "batch")
+
+
+# ------------------------------------------------------------------------------------ configuration
+@dataclass
+class TrainConfig:
+    """A training run. ``None`` fields take the preset's value (:data:`TRAIN_PRESETS`)."""
+
+    data: str = "synthetic:2000"          # a dataset folder (mmn.dataset) or "synthetic:N"
+    out: str = "runs/matchnet"
+    preset: str = "cpu"                   # model preset (mmn.network.PRESETS) and its training defaults
+    descriptor_dim: int | None = None     # override D of the preset
+    epochs: int | None = None
+    batch_size: int | None = None         # per process
+    lr: float | None = None
+    alpha: float = 5.0                    # soft-margin weight (paper: 5)
+    seed: int = 0
+    resume: bool = False
+    overwrite: bool = False               # start afresh even if ``out`` already holds a run
+    max_steps: int | None = None          # stop after this many optimiser steps in total
+    hard_negatives: bool = False          # in-batch hardest negatives (beyond the paper)
+    exclude_false_negatives: bool = False  # passed to the dataset's negative sampler
+    vgg_weights: str | None = None        # a torchvision-format VGG16 state dict
+    augment: bool = True                  # z-rotation + jitter of the volumes (authors' code)
+    num_workers: int = 0
+    val_every: int = 1                    # validate every N epochs (0 = never); the last epoch always
+    val_split: str = "val"
+    checkpoint_every: int = 500           # also write last.pt every N steps (0 = only at epoch ends)
+    device: str = "auto"                  # "auto", "cpu", "cuda"
+    progress: bool = True
+
+    def resolved(self) -> "TrainConfig":
+        """A copy with the preset's defaults filled in."""
+        if self.preset not in TRAIN_PRESETS:
+            raise ConfigError(f"unknown preset {self.preset!r}; choose one of {sorted(TRAIN_PRESETS)}")
+        d = dataclasses.asdict(self)
+        for key, value in TRAIN_PRESETS[self.preset].items():
+            if d[key] is None:
+                d[key] = value
+        cfg = TrainConfig(**d)
+        if cfg.epochs < 1 or cfg.batch_size < 1 or not cfg.lr > 0:
+            raise ConfigError(f"epochs, batch size and learning rate must be positive "
+                              f"(got {cfg.epochs}, {cfg.batch_size}, {cfg.lr})")
+        if cfg.max_steps is not None and cfg.max_steps < 0:
+            raise ConfigError(f"max_steps must be >= 0, got {cfg.max_steps}")
+        return cfg
+
+    def model_config(self) -> ModelConfig:
+        overrides = {} if self.descriptor_dim is None else {"descriptor_dim": int(self.descriptor_dim)}
+        return network.get_preset(self.preset, **overrides)
+
+    def command_line(self) -> str:
+        """An equivalent ``python -m mmn train`` command."""
+        args = ["python", "-m", "mmn", "train", "--data", self.data, "--preset", self.preset, "--out", self.out]
+        defaults = TrainConfig()
+        for f in dataclasses.fields(self):
+            if f.name in ("data", "preset", "out", "progress"):
+                continue
+            value = getattr(self, f.name)
+            if value == getattr(defaults, f.name):
+                continue
+            flag = "--" + f.name.replace("_", "-")
+            if isinstance(value, bool):
+                args += [flag] if value else ([f"--no-{f.name.replace('_', '-')}"] if f.name == "augment" else [])
+            else:
+                args += [flag, str(value)]
+        return shlex.join(args)
+
+
+# Fields that may differ between a run and its --resume (they do not change what a step computes).
+RESUMABLE_CHANGES = {"epochs", "max_steps", "val_every", "num_workers", "checkpoint_every", "progress",
+                     "resume", "device", "out", "overwrite"}
+
+
+@dataclass
+class TrainResult:
+    run_dir: Path
+    model: MatchNet
+    model_config: ModelConfig
+    config: TrainConfig
+    steps: dict[str, list]                # per-step columns (STEP_COLUMNS)
+    epochs: list[dict]                    # per-epoch records (train loss, validation recall, timing)
+    metrics: dict                         # last and best validation metrics
+    last_checkpoint: Path | None
+    best_checkpoint: Path | None
+    data_wait_share: float                # share of step time spent waiting for the next batch
+    triplets_per_second: float            # over the steps run in this call (all ranks together)
+
+
+# -------------------------------------------------------------------------- synthetic triplet data
+class _Rect:
+    """A planar rectangle ``origin + s a + t b`` (s, t in [0, 1]) with a fixed normal."""
+
+    def __init__(self, origin, a, b, normal):
+        self.o, self.a, self.b = (np.asarray(v, np.float64) for v in (origin, a, b))
+        n = np.asarray(normal, np.float64)
+        self.n = n / np.linalg.norm(n)
+        self.area = float(np.linalg.norm(np.cross(self.a, self.b)))
+
+    def sample(self, n, g):
+        st = g.random((n, 2))
+        return self.o + st[:, :1] * self.a + st[:, 1:] * self.b
+
+    def intersect(self, origin, dirs):
+        denom = dirs @ self.n
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = ((self.o - origin) @ self.n) / denom
+        p = origin + t[:, None] * dirs - self.o
+        s = p @ self.a / (self.a @ self.a)
+        u = p @ self.b / (self.b @ self.b)
+        ok = (np.abs(denom) > 1e-9) & (t > 0) & (s >= 0) & (s <= 1) & (u >= 0) & (u <= 1)
+        return np.where(ok, t, np.inf), np.broadcast_to(self.n, dirs.shape)
+
+
+class _Pole:
+    """A vertical cylinder (axis through ``centre`` (x, y), radius r, z in [z0, z1])."""
+
+    def __init__(self, centre, radius, z0, z1):
+        self.c, self.r, self.z0, self.z1 = np.asarray(centre, np.float64), float(radius), float(z0), float(z1)
+        self.area = 2 * math.pi * self.r * (self.z1 - self.z0)
+
+    def sample(self, n, g):
+        phi = g.uniform(0, 2 * math.pi, n)
+        return np.column_stack([self.c[0] + self.r * np.cos(phi), self.c[1] + self.r * np.sin(phi),
+                                g.uniform(self.z0, self.z1, n)])
+
+    def intersect(self, origin, dirs):
+        o = origin[:2] - self.c
+        a = (dirs[:, :2] ** 2).sum(1)
+        b = 2 * dirs[:, :2] @ o
+        c = o @ o - self.r ** 2
+        disc = b * b - 4 * a * c
+        sq = np.sqrt(np.maximum(disc, 0))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (-b - sq) / (2 * a)
+        z = origin[2] + t * dirs[:, 2]
+        ok = (disc > 0) & (t > 0) & (z >= self.z0) & (z <= self.z1)
+        t = np.where(ok, t, np.inf)
+        hit = origin + np.where(ok, t, 0)[:, None] * dirs
+        normal = np.column_stack([(hit[:, :2] - self.c) / self.r, np.zeros(len(t))])
+        return t, normal
+
+
+class _Blob:
+    """An ellipsoid (a tree crown, a bush): centre c, radii (rx, ry, rz)."""
+
+    def __init__(self, centre, radii):
+        self.c, self.radii = np.asarray(centre, np.float64), np.asarray(radii, np.float64)
+        rx, ry, rz = self.radii
+        p = 1.6  # Knud Thomsen's approximation of the ellipsoid's area
+        self.area = 4 * math.pi * (((rx * ry) ** p + (rx * rz) ** p + (ry * rz) ** p) / 3) ** (1 / p)
+
+    def sample(self, n, g):
+        v = g.normal(size=(n, 3))
+        return self.c + self.radii * v / np.linalg.norm(v, axis=1, keepdims=True)
+
+    def intersect(self, origin, dirs):
+        o = (origin - self.c) / self.radii
+        d = dirs / self.radii
+        a = (d * d).sum(1)
+        b = 2 * d @ o
+        c = o @ o - 1
+        disc = b * b - 4 * a * c
+        t = (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a)
+        ok = (disc > 0) & (t > 0)
+        t = np.where(ok, t, np.inf)
+        hit = origin + np.where(ok, t, 0)[:, None] * dirs
+        normal = (hit - self.c) / self.radii ** 2
+        return t, normal / np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
+
+
+SYNTHETIC_KINDS = ("wall_edge", "corner", "pole", "blob")
+
+
+def synthetic_scene(world_seed: int, keypoint: int):
+    """The surfaces around one synthetic 3D keypoint (at the origin, z up, open side towards +x).
+
+    A wall whose top edge is at the keypoint's height offset, an inside corner of some opening angle,
+    a pole of some radius, or a blob; half of them with a horizontal ledge at some height. The
+    parameters are continuous, so neighbouring keypoints can be hard to tell apart.
+    """
+    g = rng(world_seed, "synthetic-keypoint", keypoint)
+    kind = SYNTHETIC_KINDS[g.integers(len(SYNTHETIC_KINDS))]
+    top = g.uniform(-0.7, 0.7)
+    surfaces = []
+    if kind == "wall_edge":
+        surfaces.append(_Rect([0, -2, -2], [0, 4, 0], [0, 0, 2 + top], [1, 0, 0]))
+    elif kind == "corner":
+        half = g.uniform(math.radians(35), math.radians(75))   # half the opening angle
+        for sign in (-1, 1):
+            d = np.array([-math.cos(half), sign * math.sin(half), 0.0])  # wall runs away from the camera
+            normal = np.array([math.sin(half), sign * math.cos(half), 0.0])
+            normal = normal if normal[0] > 0 else -normal
+            surfaces.append(_Rect([0, 0, -2], 2 * d, [0, 0, 2 + top + 1], normal))
+    elif kind == "pole":
+        r = g.uniform(0.08, 0.45)
+        surfaces.append(_Pole([-r, 0], r, -2, top + 1.2))
+    else:
+        r = g.uniform(0.35, 0.9)
+        surfaces.append(_Blob([-r, 0, top * 0.5], [r, r * g.uniform(0.8, 1.25), r * g.uniform(0.6, 1.2)]))
+    if g.random() < 0.5:
+        ledge = g.uniform(-0.8, 0.8)
+        depth = g.uniform(0.2, 0.7)
+        surfaces.append(_Rect([0, -2, ledge], [depth, 0, 0], [0, 4, 0], [0, 0, 1]))
+    density = g.uniform(150, 900)   # Lidar points per square metre: some volumes need padding
+    return kind, surfaces, density, g.uniform(0, 2 * math.pi)
+
+
+def synthetic_volume(world_seed: int, keypoint: int, num_points: int) -> np.ndarray:
+    """(num_points, 3) float32: the scene's points within 1 m of the keypoint, centred on it, in a
+    gravity-aligned frame of arbitrary heading; zero-padded when fewer (like the authors' data)."""
+    _, surfaces, density, heading = synthetic_scene(world_seed, keypoint)
+    g = rng(world_seed, "synthetic-volume", keypoint)
+    pts = [s.sample(max(1, int(density * s.area)), g) for s in surfaces]
+    pts = np.concatenate(pts)
+    pts = pts[np.linalg.norm(pts, axis=1) <= 1.0]
+    pts = pts + g.normal(0, 0.01, pts.shape)          # range noise
+    if len(pts) > num_points:
+        pts = pts[g.choice(len(pts), num_points, replace=False)]
+    c, s = math.cos(heading), math.sin(heading)
+    pts = pts @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]).T
+    out = np.zeros((num_points, 3), np.float32)
+    out[: len(pts)] = pts
+    return out
+
+
+def synthetic_patch(world_seed: int, keypoint: int, view: int, size: int = 128, render: int = 64) -> np.ndarray:
+    """(3, size, size) uint8 RGB: a ray-cast view of the keypoint's scene from a random viewpoint.
+
+    Camera 4-8 m away within +-50 deg of the open side, looking at the keypoint, random light and
+    albedo (so colour carries no identity), shading by the surface normal, sensor noise. Ray cast at
+    ``render`` x ``render`` and resized to ``size`` (4x fewer rays; the patch stays smooth).
+    """
+    import cv2
+
+    size, out_size = render, size
+    _, surfaces, _, _ = synthetic_scene(world_seed, keypoint)
+    g = rng(world_seed, "synthetic-view", keypoint, view)
+    dist, azim = g.uniform(4, 8), g.uniform(-math.radians(50), math.radians(50))
+    cam = np.array([dist * math.cos(azim), dist * math.sin(azim), g.uniform(-0.8, 0.8)])
+    fwd = -cam / np.linalg.norm(cam)
+    right = np.cross(fwd, [0, 0, 1.0])
+    right /= np.linalg.norm(right)
+    down = np.cross(fwd, right)
+    focal = (size / 2) * np.linalg.norm(cam) / (1.2 * g.uniform(0.8, 1.25))  # patch ~ +-1.2 m (x scale)
+    v, u = np.mgrid[0:size, 0:size] + 0.5 - size / 2
+    dirs = fwd + (u.reshape(-1, 1) * right + v.reshape(-1, 1) * down) / focal
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    depth = np.full(len(dirs), np.inf)
+    normal = np.zeros_like(dirs)
+    albedo = np.zeros_like(dirs)
+    for s in surfaces:
+        t, n = s.intersect(cam, dirs)
+        closer = t < depth
+        depth[closer] = t[closer]
+        normal[closer] = n[closer]
+        albedo[closer] = g.uniform(0.35, 1.0, 3)
+    light = np.array([g.uniform(-1, 1), g.uniform(-1, 1), g.uniform(0.3, 1.0)])
+    light /= np.linalg.norm(light)
+    n_dot = np.abs(normal @ light)   # two-sided surfaces
+    hit = np.isfinite(depth)
+    shade = albedo * (0.25 + 0.75 * n_dot)[:, None]
+    sky = np.array(g.uniform(0.1, 0.9, 3)) * (1 - 0.3 * (v.reshape(-1) / size + 0.5))[:, None]
+    img = np.where(hit[:, None], shade, sky).reshape(size, size, 3).astype(np.float32)
+    if out_size != size:
+        img = cv2.resize(img, (out_size, out_size), interpolation=cv2.INTER_LINEAR)
+    img = img + g.normal(0, 0.03, img.shape).astype(np.float32)
+    img = np.clip(img * 255, 0, 255).astype(np.uint8)
+    return np.ascontiguousarray(img.transpose(2, 0, 1))
+
+
+class SyntheticTriplets(torch.utils.data.Dataset):
+    """A learnable in-memory stand-in for ``mmn.dataset.TripletDataset`` (same interface).
+
+    ``num_triplets`` anchors: ``views`` patches of each of ``num_triplets // views`` keypoints; the
+    positive is the anchor's volume, the negative a random other keypoint's, drawn per (seed, epoch).
+    Items are rendered on first access (deterministically) and kept when ``cache`` is on; the object
+    itself stays small, so it is cheap to send to DataLoader workers. ``render`` is the ray-cast
+    resolution of the 128x128 patches (lower is faster).
+    """
+
+    def __init__(self, num_triplets: int = 2000, num_points: int = 1024, seed: int = 0, views: int = 2,
+                 world_seed: int = 0, first_keypoint: int = 0, render: int = 64, cache: bool = True):
+        if num_triplets < 2 * views:
+            raise ConfigError(f"a synthetic triplet set needs at least {2 * views} triplets, got {num_triplets}")
+        self.num_points, self.seed, self.views, self.world_seed = int(num_points), int(seed), int(views), int(world_seed)
+        self.num_keypoints = int(num_triplets) // self.views
+        self.first_keypoint, self.render, self.cache = int(first_keypoint), int(render), bool(cache)
+        self.epoch = 0
+        self._volumes: dict[int, np.ndarray] = {}
+        self._patches: dict[int, np.ndarray] = {}
+
+    def __getstate__(self):   # workers re-render: do not pickle the caches
+        return {**self.__dict__, "_volumes": {}, "_patches": {}}
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return self.num_keypoints * self.views
+
+    def volume(self, k: int) -> np.ndarray:
+        v = self._volumes.get(k)
+        if v is None:
+            v = synthetic_volume(self.world_seed, self.first_keypoint + k, self.num_points)
+            if self.cache:
+                self._volumes[k] = v
+        return v
+
+    def patch(self, i: int) -> np.ndarray:
+        p = self._patches.get(i)
+        if p is None:
+            k, view = divmod(int(i), self.views)
+            p = synthetic_patch(self.world_seed, self.first_keypoint + k, view, render=self.render)
+            if self.cache:
+                self._patches[i] = p
+        return p
+
+    def _negative(self, i: int, keypoint: int) -> int:
+        other = rng(self.seed, "synthetic-negative", self.epoch, i).integers(self.num_keypoints - 1)
+        return int(other + (other >= keypoint))
+
+    def __getitem__(self, i: int) -> dict:
+        if not 0 <= i < len(self):
+            raise IndexError(i)
+        k = int(i) // self.views
+        neg = self._negative(i, k)
+        return {"anchor": torch.from_numpy(self.patch(i).copy()),
+                "positive": torch.from_numpy(self.volume(k).copy()),
+                "negative": torch.from_numpy(self.volume(neg).copy()),
+                "volume_id": k, "neg_volume_id": neg}
+
+
+class SyntheticRetrievalSet:
+    """A stand-in for ``mmn.dataset.RetrievalSet``: ``num_groups`` "submaps" of ``volumes_per_group``
+    held-out keypoints (disjoint from the training keypoints), ``patches_per_volume`` views each."""
+
+    def __init__(self, num_groups: int = 8, volumes_per_group: int = 40, patches_per_volume: int = 1,
+                 num_points: int = 1024, world_seed: int = 0, first_keypoint: int = 10_000_000, render: int = 64):
+        self.num_points, self.world_seed, self.first_keypoint = int(num_points), int(world_seed), int(first_keypoint)
+        self.render = int(render)
+        self.patches_per_volume = int(patches_per_volume)
+        self.groups = []
+        for gi in range(num_groups):
+            vols = np.arange(gi * volumes_per_group, (gi + 1) * volumes_per_group)
+            patches = np.arange(vols[0] * patches_per_volume, (vols[-1] + 1) * patches_per_volume)
+            self.groups.append({"patches": patches, "volumes": vols,
+                                "true": (patches // patches_per_volume) - vols[0]})
+
+    def patches(self, idx) -> np.ndarray:
+        idx = np.asarray(idx, np.int64).reshape(-1)
+        out = np.zeros((len(idx), 3, 128, 128), np.uint8)
+        for j, p in enumerate(idx):
+            k, view = divmod(int(p), self.patches_per_volume)
+            out[j] = synthetic_patch(self.world_seed, self.first_keypoint + k, 100 + view, render=self.render)
+        return out
+
+    def volumes(self, idx) -> np.ndarray:
+        idx = np.asarray(idx, np.int64).reshape(-1)
+        return np.stack([synthetic_volume(self.world_seed, self.first_keypoint + int(k), self.num_points)
+                         for k in idx]) if len(idx) else np.zeros((0, self.num_points, 3), np.float32)
+
+
+def open_datasets(config: TrainConfig, num_points: int, with_val: bool = True):
+    """(training TripletDataset, validation RetrievalSet or None) for ``config.data``."""
+    spec = str(config.data)
+    if spec.startswith("synthetic"):
+        try:
+            n = int(spec.split(":", 1)[1]) if ":" in spec else 2000
+        except ValueError:
+            raise ConfigError(f"--data synthetic:N expects an integer N, got {spec!r}") from None
+        train_set = SyntheticTriplets(n, num_points=num_points, seed=config.seed)
+        return train_set, (SyntheticRetrievalSet(num_points=num_points) if with_val else None)
+    root = Path(spec)
+    if not root.exists():
+        raise MissingFileError("dataset folder not found (build it with 'python -m mmn dataset')", root)
+    try:
+        from .dataset import RetrievalSet, TripletDataset
+    except ImportError as e:
+        raise DependencyError(f"mmn.dataset is not available ({e}); use --data synthetic:N meanwhile") from e
+    train_set = TripletDataset(root, split="train", num_points=num_points,
+                               exclude_false_negatives=config.exclude_false_negatives, seed=config.seed)
+    val_set = RetrievalSet(root, split=config.val_split, num_points=num_points) if with_val else None
+    return train_set, val_set
+
+
+# ----------------------------------------------------------------------------------- augmentation
+def augment_volumes(points: torch.Tensor, generator: torch.Generator, jitter_sigma: float = 0.01,
+                    jitter_clip: float = 0.05) -> torch.Tensor:
+    """Random rotation about z in [0, 2 pi) and clipped Gaussian jitter for a batch (B, N, 3).
+
+    Zero-padded rows are first filled with copies of real points (see ``mmn.network``), so padding does
+    not turn into a jittered blob at the keypoint.
+    """
+    points = network.fill_zero_padding(points)
+    b = points.shape[0]
+    theta = torch.rand(b, generator=generator, device=generator.device) * (2 * math.pi)
+    c, s = torch.cos(theta), torch.sin(theta)
+    zeros, ones = torch.zeros_like(c), torch.ones_like(c)
+    rot = torch.stack([torch.stack([c, -s, zeros], -1), torch.stack([s, c, zeros], -1),
+                       torch.stack([zeros, zeros, ones], -1)], 1)   # (B, 3, 3)
+    noise = torch.randn(points.shape, generator=generator, device=generator.device) * jitter_sigma
+    return points @ rot.transpose(1, 2).to(points.dtype) + noise.clamp_(-jitter_clip, jitter_clip).to(points.dtype)
+
+
+# ------------------------------------------------------------------------------------ distribution
+@dataclass
+class Dist:
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
+    initialised_here: bool = False
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def enabled(self) -> bool:
+        return self.world_size > 1
+
+
+def setup_distributed(device: str = "auto") -> Dist:
+    """Join the ``torchrun`` process group when launched by it (gloo on CPU, nccl on CUDA)."""
+    world_size = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    use_cuda = torch.cuda.is_available() if device == "auto" else device == "cuda"
+    if use_cuda and not torch.cuda.is_available():
+        raise ConfigError("--device cuda asked for, but torch sees no CUDA device")
+    dev = torch.device(f"cuda:{local_rank % torch.cuda.device_count()}") if use_cuda else torch.device("cpu")
+    if use_cuda:
+        torch.cuda.set_device(dev)
+    here = False
+    if world_size > 1 and not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if use_cuda else "gloo", init_method="env://")
+        here = True
+    return Dist(rank, world_size, local_rank, dev, here)
+
+
+class ResumableDistributedSampler(DistributedSampler):
+    """``DistributedSampler`` (order from (seed, epoch), padded to equal shares) that can start part-way
+    into an epoch, for a bitwise resume."""
+
+    def __init__(self, dataset, num_replicas, rank, seed, start: int = 0):
+        super().__init__(dataset, num_replicas=num_replicas, rank=rank, shuffle=True, seed=seed, drop_last=False)
+        self.start = int(start)
+
+    def __iter__(self):
+        indices = list(super().__iter__())
+        return iter(indices[self.start:])
+
+    def __len__(self) -> int:
+        return max(0, self.num_samples - self.start)
+
+
+def parameter_hash(model: torch.nn.Module) -> str:
+    """sha256 over the bit patterns of all parameters (not buffers: batch-norm running statistics are
+    per rank between DDP's broadcasts), in registration order."""
+    h = hashlib.sha256()
+    for name, t in model.named_parameters():
+        h.update(name.encode())
+        h.update(t.detach().cpu().contiguous().view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
+
+
+# ------------------------------------------------------------------------------------- checkpoints
+def _rng_states() -> dict:
+    np_state = np.random.get_state()
+    states = {"torch": torch.get_rng_state(),
+              "numpy": {"keys": torch.from_numpy(np_state[1].astype(np.int64)), "pos": int(np_state[2]),
+                        "has_gauss": int(np_state[3]), "cached_gaussian": float(np_state[4])},
+              "python": list(random.getstate()[1])}
+    if torch.cuda.is_available():
+        states["cuda"] = torch.cuda.get_rng_state_all()
+    return states
+
+
+def _set_rng_states(states: dict) -> None:
+    torch.set_rng_state(states["torch"])
+    n = states["numpy"]
+    np.random.set_state(("MT19937", n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"],
+                         n["cached_gaussian"]))
+    random.setstate((3, tuple(states["python"]), None))
+    if "cuda" in states and torch.cuda.is_available() and len(states["cuda"]) == torch.cuda.device_count():
+        torch.cuda.set_rng_state_all(states["cuda"])
+
+
+def save_checkpoint(path: str | os.PathLike, payload: dict) -> Path:
+    """Write a checkpoint atomically (temporary name, then rename)."""
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
+    return path
+
+
+def read_checkpoint(path: str | os.PathLike, map_location=None) -> dict:
+    """A checkpoint's dict, loaded with ``weights_only=True``; clear errors for missing or foreign files."""
+    path = Path(path)
+    if not path.exists():
+        raise MissingFileError("checkpoint not found", path)
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:
+        raise CheckpointError(f"not a readable weights-only torch checkpoint ({type(e).__name__}: {e})", path) from e
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        found = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
+        raise CheckpointError(f"not an mmn MatchNet checkpoint (format {found!r}, expected {CHECKPOINT_FORMAT!r})", path)
+    for key in ("model_state", "model_config"):
+        if key not in ckpt:
+            raise CheckpointError(f"checkpoint lacks {key!r}", path)
+    return ckpt
+
+
+ARCHITECTURE_FIELDS = ("descriptor_dim", "image_width", "point_width", "input_tnet", "feature_tnet", "batch_norm")
+
+
+def load_model_state(model: MatchNet, ckpt: dict | str | os.PathLike) -> MatchNet:
+    """Load a checkpoint's weights into ``model``; a :class:`CheckpointError` says what does not fit."""
+    path = None
+    if not isinstance(ckpt, dict):
+        path, ckpt = ckpt, read_checkpoint(ckpt, map_location="cpu")
+    stored = ckpt["model_config"]
+    diffs = [f"{k}: checkpoint {stored.get(k)!r}, model {getattr(model.config, k)!r}"
+             for k in ARCHITECTURE_FIELDS if stored.get(k) != getattr(model.config, k)]
+    if diffs:
+        raise CheckpointError("checkpoint does not fit the model (different architecture): " + "; ".join(diffs), path)
+    try:
+        model.load_state_dict(ckpt["model_state"], strict=True)
+    except RuntimeError as e:
+        raise CheckpointError(f"checkpoint weights do not fit the model: {e}", path) from e
+    # the input normalisation is part of what the weights expect
+    model.image_branch.input_norm = stored.get("input_norm", model.config.input_norm)
+    model.config = model.config.replace(input_norm=model.image_branch.input_norm)
+    return model
+
+
+def load_checkpoint(path: str | os.PathLike, map_location=None) -> tuple[MatchNet, dict]:
+    """Rebuild the model from a checkpoint's stored config and load its weights: ``(model, ckpt)``."""
+    ckpt = read_checkpoint(path, map_location=map_location)
+    try:
+        config = ModelConfig.from_dict(ckpt["model_config"])
+    except (ConfigError, TypeError) as e:
+        raise CheckpointError(f"checkpoint has an invalid model config ({e})", path) from e
+    model = MatchNet(config)
+    load_model_state(model, ckpt)
+    if map_location is not None:
+        model.to(map_location)
+    model.eval()
+    return model, ckpt
+
+
+def export_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, half: bool = True,
+                      extra_metrics: dict | None = None) -> Path:
+    """A small inference-only copy (no optimiser or RNG state; fp16 weights by default) to ship."""
+    ckpt = read_checkpoint(src, map_location="cpu")
+    state = {k: (v.half() if half and v.is_floating_point() else v) for k, v in ckpt["model_state"].items()}
+    slim = {k: ckpt[k] for k in ("format", "model_config", "train_config", "metrics", "command", "seed",
+                                 "epoch", "step", "versions") if k in ckpt}
+    slim["model_state"] = state
+    slim["exported_from"] = os.fspath(src)
+    if extra_metrics:
+        slim["metrics"] = {**slim.get("metrics", {}), **extra_metrics}
+    return save_checkpoint(dst, slim)
+
+
+# -------------------------------------------------------------------------------------- validation
+def evaluate_retrieval(model: MatchNet, val_set, batch_size: int = 128, progress_bar: bool = False) -> dict:
+    """Recall@1 and @5 of every patch among all volumes of its group (submap), chance beside it."""
+    hits = {1: 0.0, 5: 0.0}
+    sizes: list[np.ndarray] = []
+    n_queries = 0
+    for group in progress(val_set.groups, desc="validation", disable=not progress_bar, leave=False):
+        patches, volumes = np.asarray(group["patches"]), np.asarray(group["volumes"])
+        if len(patches) == 0 or len(volumes) == 0:
+            continue
+        q = np.concatenate([model.embed_patches(val_set.patches(patches[s:s + batch_size]), batch_size)
+                            for s in range(0, len(patches), batch_size)])
+        db = np.concatenate([model.embed_volumes(val_set.volumes(volumes[s:s + batch_size]), batch_size)
+                             for s in range(0, len(volumes), batch_size)])
+        r = recall_at_k(q, db, np.asarray(group["true"]), ks=(1, 5))
+        for k in hits:
+            hits[k] += r[k] * len(patches)
+        sizes.append(np.full(len(patches), len(volumes)))
+        n_queries += len(patches)
+    if n_queries == 0:
+        nan = float("nan")
+        return {"recall@1": nan, "recall@5": nan, "chance@1": nan, "chance@5": nan, "queries": 0}
+    chance = chance_recall_at_k(np.concatenate(sizes), ks=(1, 5))
+    return {"recall@1": hits[1] / n_queries, "recall@5": hits[5] / n_queries,
+            "chance@1": chance[1], "chance@5": chance[5], "queries": n_queries,
+            "mean_volumes_per_group": float(np.mean(np.concatenate(sizes)))}
+
+
+@torch.no_grad()
+def sample_distances(model: MatchNet, dataset, n: int = 256, seed: int = 0, batch_size: int = 64):
+    """``(d_pos, d_neg)`` float arrays for ``n`` random triplets of ``dataset`` (eval mode, no
+    augmentation): the histograms before and after training show what the loss does."""
+    idx = np.sort(rng(seed, "sample-distances").choice(len(dataset), min(n, len(dataset)), replace=False))
+    d_pos, d_neg = [], []
+    for s in range(0, len(idx), batch_size):
+        items = [dataset[int(i)] for i in idx[s:s + batch_size]]
+        p = model.embed_patches(torch.stack([it["anchor"] for it in items]))
+        q_pos = model.embed_volumes(torch.stack([it["positive"] for it in items]))
+        q_neg = model.embed_volumes(torch.stack([it["negative"] for it in items]))
+        d_pos.append(np.linalg.norm(p - q_pos, axis=1))
+        d_neg.append(np.linalg.norm(p - q_neg, axis=1))
+    return np.concatenate(d_pos), np.concatenate(d_neg)
+
+
+# ------------------------------------------------------------------------------------------ figure
+def plot_loss_curve(steps: dict[str, list], epochs: list[dict], path: str | os.PathLike) -> Path:
+    """Training loss per step (and its running mean) and validation recall per epoch, as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_loss, ax_rec) = plt.subplots(1, 2, figsize=(11, 4))
+    if steps["step"]:
+        x, y = np.asarray(steps["step"]), np.asarray(steps["loss"])
+        ax_loss.plot(x, y, lw=0.6, alpha=0.4, label="loss per step")
+        w = max(1, min(50, len(y) // 10))
+        if len(y) >= w:
+            smooth = np.convolve(y, np.ones(w) / w, mode="valid")
+            ax_loss.plot(x[w - 1:], smooth, lw=1.5, label=f"running mean ({w} steps)")
+        ax_loss.axhline(math.log(2), color="grey", ls=":", lw=1, label="ln 2 (d_pos = d_neg)")
+    ax_loss.set(xlabel="step", ylabel="soft-margin triplet loss", title="training loss")
+    ax_loss.legend(fontsize=8)
+    val = [e for e in epochs if e.get("val")]
+    if val:
+        ep = [e["epoch"] + 1 for e in val]
+        for k, style in ((1, "o-"), (5, "s-")):
+            ax_rec.plot(ep, [e["val"][f"recall@{k}"] for e in val], style, label=f"recall@{k}")
+            ax_rec.plot(ep, [e["val"][f"chance@{k}"] for e in val], style[0] + ":", color="grey",
+                        label=f"chance@{k}")
+        ax_rec.set_ylim(0, 1)
+        ax_rec.legend(fontsize=8)
+    else:
+        ax_rec.text(0.5, 0.5, "no validation yet", ha="center", va="center", transform=ax_rec.transAxes)
+    ax_rec.set(xlabel="epoch", ylabel="recall", title="validation: patch -> volumes of its submap")
+    fig.tight_layout()
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    return path
+
+
+# ---------------------------------------------------------------------------------------- training
+def _versions() -> dict:
+    from . import __version__
+
+    return {"mmn": str(__version__), "torch": str(torch.__version__), "numpy": str(np.__version__)}
+
+
+def _batch_step_seed(seed: int, what: str, step: int, rank: int) -> int:
+    return derive_seed(seed, what, step, rank) & ((1 << 63) - 1)
+
+
+def train(config: TrainConfig, dataset=None, val_set=None, command: str | None = None) -> TrainResult:
+    """Train (or ``config.resume``) a MatchNet; the Python face of ``python -m mmn train``.
+
+    ``dataset`` / ``val_set`` replace the ones ``config.data`` names (any objects with the
+    ``TripletDataset`` / ``RetrievalSet`` interface); ``val_set=False`` disables validation.
+    """
+    cfg = config.resolved()
+    run_dir = Path(cfg.out)
+    ddp = setup_distributed(cfg.device)
+    try:
+        return _train(cfg, run_dir, ddp, dataset, val_set, command)
+    finally:
+        if ddp.initialised_here and dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def _train(cfg: TrainConfig, run_dir: Path, ddp: Dist, dataset, val_set, command) -> TrainResult:
+    model_config = cfg.model_config()
+    command = command or cfg.command_line()
+
+    # ---- resume: the stored configuration wins, except the fields that do not change a step
+    ckpt = None
+    if cfg.resume:
+        ckpt = read_checkpoint(run_dir / "last.pt", map_location="cpu")
+        stored = TrainConfig(**{**ckpt["train_config"], "progress": cfg.progress})
+        diffs = [f"{f.name}: run {getattr(stored, f.name)!r}, now {getattr(cfg, f.name)!r}"
+                 for f in dataclasses.fields(cfg)
+                 if f.name not in RESUMABLE_CHANGES and getattr(stored, f.name) != getattr(cfg, f.name)]
+        if diffs:
+            raise ConfigError("--resume with a different configuration than the run in "
+                              f"{run_dir}: " + "; ".join(diffs))
+        model_config = ModelConfig.from_dict(ckpt["model_config"])
+        commands = list(ckpt.get("commands", [ckpt.get("command", "")])) + [command]
+    else:
+        if (run_dir / "last.pt").exists() and not cfg.overwrite:
+            raise ConfigError(f"{run_dir} already holds a run (last.pt): pass --resume to continue it, "
+                              "--overwrite to start afresh, or choose another --out")
+        commands = [command]
+
+    # ---- model (identical initialisation on every rank), optional ImageNet conv weights
+    torch.manual_seed(derive_seed(cfg.seed, "init"))
+    model = MatchNet(model_config)
+    if cfg.vgg_weights and ckpt is None:
+        network.load_vgg16_weights(model, cfg.vgg_weights)
+        model_config = model.config
+    elif ckpt is None and not model_config.batch_norm and model_config.image_weights is None and ddp.is_main:
+        warnings.warn("training without batch norm from scratch (no --vgg-weights): the paper started "
+                      "from ImageNet VGG16 weights, and in our measurements a from-scratch model without "
+                      "batch norm stayed at chance recall; consider --vgg-weights or the cpu preset",
+                      MMNWarning)
+    model.to(ddp.device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=(0.9, 0.999))
+
+    # ---- data
+    if dataset is None or val_set is None:
+        own_train, own_val = open_datasets(cfg, model_config.num_points,
+                                           with_val=val_set is None and cfg.val_every > 0)
+        dataset = own_train if dataset is None else dataset
+        val_set = own_val if val_set is None else val_set
+    if val_set is False or cfg.val_every <= 0:
+        val_set = None
+    if len(dataset) == 0:
+        raise ConfigError("the training set is empty")
+
+    # ---- state
+    steps: dict[str, list] = {c: [] for c in STEP_COLUMNS}
+    epochs_log: list[dict] = []
+    best: dict | None = None
+    start_epoch, start_batch, global_step = 0, 0, 0
+    if ckpt is not None:
+        load_model_state(model, ckpt)
+        optimizer.load_state_dict(ckpt["optimizer_state"])
+        _set_rng_states(ckpt["rng"])
+        hist = ckpt["history"]
+        table = hist["steps"]
+        for j, c in enumerate(hist["step_columns"]):
+            steps[c] = table[:, j].tolist()
+        steps["step"] = [int(s) for s in steps["step"]]
+        steps["epoch"] = [int(s) for s in steps["epoch"]]
+        steps["batch"] = [int(s) for s in steps["batch"]]
+        epochs_log = list(hist["epochs"])
+        best = ckpt["metrics"].get("best")
+        start_epoch, start_batch, global_step = ckpt["epoch"], ckpt["epoch_batch"], ckpt["step"]
+
+    net = model
+    if ddp.enabled:
+        net = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[ddp.device.index] if ddp.device.type == "cuda" else None)
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    log_path = run_dir / "log.jsonl"
+    if ddp.is_main and ckpt is None:   # a fresh run: nothing of an overwritten one may survive
+        for name in ("last.pt", "best.pt", "metrics.json", "replicas.json", "loss_curve.png"):
+            (run_dir / name).unlink(missing_ok=True)
+    if ddp.is_main:
+        write_json_atomic(run_dir / "config.json", {"train": dataclasses.asdict(cfg), "model": model_config.to_dict(),
+                                                    "command": commands[0], "commands": commands,
+                                                    "world_size": ddp.world_size,
+                                                    "versions": _versions()})
+        # the log restarts from the checkpoint's history, so it never holds steps that were undone
+        write_text_atomic(log_path, "".join(json.dumps(r) + "\n" for r in _log_records(steps, epochs_log)))
+    log_file = open(log_path, "a") if ddp.is_main else None
+
+    def checkpoint_payload(epoch: int, epoch_batch: int, metrics: dict) -> dict:
+        cols = list(STEP_COLUMNS)
+        table = torch.tensor([steps[c] for c in cols], dtype=torch.float64).T.reshape(-1, len(cols))
+        return {"format": CHECKPOINT_FORMAT, "model_state": model.state_dict(),
+                "model_config": model_config.to_dict(), "train_config": dataclasses.asdict(cfg),
+                "metrics": metrics, "command": commands[0], "commands": commands, "seed": cfg.seed, "epoch": epoch,
+                "epoch_batch": epoch_batch, "step": global_step, "world_size": ddp.world_size,
+                "optimizer_state": optimizer.state_dict(), "rng": _rng_states(),
+                "history": {"step_columns": cols, "steps": table, "epochs": epochs_log},
+                "versions": _versions()}
+
+    last_path = run_dir / "last.pt"
+    best_path = run_dir / "best.pt"
+    n_batches = math.ceil(math.ceil(len(dataset) / ddp.world_size) / cfg.batch_size)
+    wait_total = step_total = 0.0
+    steps_here = triplets_here = 0
+    stop = cfg.max_steps is not None and global_step >= cfg.max_steps
+    position = (start_epoch, start_batch)     # where a resume would continue: (epoch, batches done in it)
+    saved_step = global_step                  # the step whose state is on disk (or untrained)
+    epoch_bar = progress(range(start_epoch, cfg.epochs), desc="epochs", disable=not (cfg.progress and ddp.is_main))
+    for epoch in epoch_bar:
+        if stop:
+            break
+        first_batch = start_batch if epoch == start_epoch else 0
+        if hasattr(dataset, "set_epoch"):
+            dataset.set_epoch(epoch)
+        sampler = ResumableDistributedSampler(dataset, ddp.world_size, ddp.rank, cfg.seed,
+                                              start=first_batch * cfg.batch_size)
+        sampler.set_epoch(epoch)
+        loader = DataLoader(dataset, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.num_workers,
+                            pin_memory=ddp.device.type == "cuda",
+                            generator=torch.Generator().manual_seed(derive_seed(cfg.seed, "loader", epoch, ddp.rank)),
+                            worker_init_fn=_worker_init if cfg.num_workers else None)
+        model.train()
+        bar = progress(total=n_batches, initial=first_batch, desc=f"epoch {epoch + 1}/{cfg.epochs}", leave=False,
+                       disable=not (cfg.progress and ddp.is_main))
+        t_prev = time.perf_counter()
+        batch_index = first_batch
+        for batch in loader:
+            t_data = time.perf_counter()
+            # everything random in the step comes from (seed, step, rank): resume is bitwise exact
+            torch.manual_seed(_batch_step_seed(cfg.seed, "dropout", global_step, ddp.rank))
+            aug = torch.Generator(device="cpu").manual_seed(_batch_step_seed(cfg.seed, "augment", global_step, ddp.rank))
+            anchor = batch["anchor"]
+            positive, negative = batch["positive"].float(), batch["negative"].float()
+            if cfg.augment:
+                positive, negative = augment_volumes(positive, aug), augment_volumes(negative, aug)
+            anchor = anchor.to(ddp.device, non_blocking=True)
+            positive = positive.to(ddp.device, non_blocking=True)
+            negative = negative.to(ddp.device, non_blocking=True)
+            p, q_pos, q_neg = net(anchor, positive, negative)
+            loss, d_pos, d_neg = network.triplet_loss(
+                p, q_pos, q_neg, alpha=cfg.alpha, hard_negatives=cfg.hard_negatives,
+                volume_id=batch.get("volume_id"), neg_volume_id=batch.get("neg_volume_id"))
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            loss_value = float(loss.detach())
+            if not math.isfinite(loss_value):
+                raise ConfigError(f"the loss became {loss_value} at step {global_step}; lower the learning rate")
+            global_step += 1
+            batch_index += 1
+            position = (epoch, batch_index)
+            t_end = time.perf_counter()
+            wait, total = t_data - t_prev, t_end - t_prev
+            t_prev = t_end
+            wait_total += wait
+            step_total += total
+            steps_here += 1
+            triplets_here += len(anchor) * ddp.world_size
+            record = {"step": global_step, "epoch": epoch, "loss": loss_value, "d_pos": float(d_pos.detach().mean()),
+                      "d_neg": float(d_neg.detach().mean()), "data_s": wait, "step_s": total, "batch": len(anchor)}
+            for c in STEP_COLUMNS:
+                steps[c].append(record[c])
+            if log_file:
+                log_file.write(json.dumps({"kind": "step", **record}) + "\n")
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss_value:.3f}", wait=f"{wait_total / max(step_total, 1e-9):.0%}")
+            stop = cfg.max_steps is not None and global_step >= cfg.max_steps
+            if stop:
+                break
+            if cfg.checkpoint_every and global_step % cfg.checkpoint_every == 0:
+                if ddp.is_main:
+                    log_file.flush()
+                    save_checkpoint(last_path, checkpoint_payload(*position, _metrics(epochs_log, best)))
+                saved_step = global_step
+        bar.close()
+        if batch_index < n_batches:      # stopped by --max-steps part-way through the epoch
+            break
+        position = (epoch + 1, 0)
+        # ---- end of epoch: validation, logs, checkpoints
+        # from the history, so that a resumed epoch reports the same mean as an uninterrupted one
+        epoch_losses = [l for l, e in zip(steps["loss"], steps["epoch"]) if e == epoch]
+        record = {"epoch": epoch, "step": global_step,
+                  "train_loss": float(np.mean(epoch_losses)) if epoch_losses else float("nan"),
+                  "data_wait_share": wait_total / max(step_total, 1e-9)}
+        if val_set is not None and ddp.is_main and ((epoch + 1) % cfg.val_every == 0 or epoch + 1 == cfg.epochs):
+            record["val"] = evaluate_retrieval(model, val_set, progress_bar=cfg.progress)
+        epochs_log.append(record)
+        if ddp.is_main:
+            improved = "val" in record and _better(record["val"], best)
+            if improved:
+                best = {"epoch": epoch, "step": global_step, **record["val"]}
+            metrics = _metrics(epochs_log, best)
+            log_file.write(json.dumps({"kind": "epoch", **record}) + "\n")
+            log_file.flush()
+            payload = checkpoint_payload(*position, metrics)
+            save_checkpoint(last_path, payload)
+            if improved:
+                save_checkpoint(best_path, payload)
+            plot_loss_curve(steps, epochs_log, run_dir / "loss_curve.png")
+            if "val" in record:
+                v = record["val"]
+                epoch_bar.set_postfix(r1=f"{v['recall@1']:.2f}", r5=f"{v['recall@5']:.2f}",
+                                      chance5=f"{v['chance@5']:.2f}")
+        saved_step = global_step
+        if ddp.enabled:
+            dist.barrier()
+
+    # ---- end of run (finished, or stopped by --max-steps)
+    if ddp.is_main:
+        if global_step != saved_step:
+            save_checkpoint(last_path, checkpoint_payload(*position, _metrics(epochs_log, best)))
+        plot_loss_curve(steps, epochs_log, run_dir / "loss_curve.png")
+        write_json_atomic(run_dir / "metrics.json", {**_metrics(epochs_log, best), "step": global_step,
+                                                     "data_wait_share": wait_total / max(step_total, 1e-9),
+                                                     "triplets_per_second": triplets_here / max(step_total, 1e-9)})
+        log_file.close()
+    if ddp.enabled:
+        hashes = [None] * ddp.world_size
+        dist.all_gather_object(hashes, parameter_hash(model))
+        if ddp.is_main:
+            write_json_atomic(run_dir / "replicas.json", {"world_size": ddp.world_size, "step": global_step,
+                                                          "parameter_sha256": hashes,
+                                                          "identical": len(set(hashes)) == 1})
+            if len(set(hashes)) != 1:
+                warnings.warn(f"data-parallel replicas diverged: {hashes}", MMNWarning)
+        dist.barrier()
+    return TrainResult(run_dir=run_dir, model=model, model_config=model_config, config=cfg, steps=steps,
+                       epochs=epochs_log, metrics=_metrics(epochs_log, best),
+                       last_checkpoint=last_path if last_path.exists() else None,
+                       best_checkpoint=best_path if best_path.exists() else None,
+                       data_wait_share=wait_total / max(step_total, 1e-9),
+                       triplets_per_second=triplets_here / max(step_total, 1e-9))
+
+
+def _worker_init(worker_id: int) -> None:
+    # workers get torch's per-worker seed (from the loader's seeded generator); numpy and random follow it
+    seed = torch.initial_seed() % (1 << 32)
+    np.random.seed(seed)
+    random.seed(seed)
+    torch.set_num_threads(1)
+
+
+def _better(val: dict, best: dict | None) -> bool:
+    if best is None:
+        return True
+    return (val["recall@5"], val["recall@1"]) > (best["recall@5"], best["recall@1"])
+
+
+def _metrics(epochs_log: list[dict], best: dict | None) -> dict:
+    last_val = next((e for e in reversed(epochs_log) if "val" in e), None)
+    return {"last": None if last_val is None else {"epoch": last_val["epoch"], "step": last_val["step"],
+                                                   **last_val["val"]},
+            "best": best,
+            "train_loss": epochs_log[-1]["train_loss"] if epochs_log else None}
+
+
+def _log_records(steps: dict[str, list], epochs_log: list[dict]):
+    by_step = {e["step"]: e for e in epochs_log}
+    for i in range(len(steps["step"])):
+        rec = {c: steps[c][i] for c in STEP_COLUMNS}
+        yield {"kind": "step", **rec}
+        if rec["step"] in by_step:
+            yield {"kind": "epoch", **by_step.pop(rec["step"])}
+    for e in by_step.values():
+        yield {"kind": "epoch", **e}
+
+
+# ------------------------------------------------------------------------------------------------ CLI
+def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
+    import textwrap
+
+    class Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+        pass
+
+    epilog = "presets:\n" + "\n".join(
+        textwrap.fill(f"{name}: batch {t['batch_size']}, lr {t['lr']:g}, {t['epochs']} epochs. Differs from "
+                      f"the paper: {network.PRESETS[name].differs_from_paper}", 96,
+                      initial_indent="  ", subsequent_indent="    ")
+        for name, t in TRAIN_PRESETS.items())
+    p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0], epilog=epilog,
+                                formatter_class=Formatter)
+    p.add_argument("--data", default="synthetic:2000",
+                   help="dataset folder written by 'python -m mmn dataset', or synthetic:N")
+    p.add_argument("--preset", default="cpu", choices=sorted(TRAIN_PRESETS), help="model + training preset")
+    p.add_argument("--out", default="runs/matchnet", help="run folder (checkpoints, logs, figure)")
+    p.add_argument("--descriptor-dim", type=int, default=None, help="D (paper: 64, 128, 256); preset's if omitted")
+    p.add_argument("--epochs", type=int, default=None, help="preset's if omitted")
+    p.add_argument("--batch-size", type=int, default=None, help="per process; preset's if omitted")
+    p.add_argument("--lr", type=float, default=None, help=f"Adam rate (paper {PAPER_LEARNING_RATE}); preset's if omitted")
+    p.add_argument("--alpha", type=float, default=5.0, help="soft-margin weight")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from last.pt")
+    p.add_argument("--overwrite", action="store_true", help="start afresh even if --out holds a run")
+    p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps in total")
+    p.add_argument("--hard-negatives", action="store_true", help="in-batch hardest negatives (beyond the paper)")
+    p.add_argument("--exclude-false-negatives", action="store_true",
+                   help="ask the dataset not to draw negatives that may show the same place")
+    p.add_argument("--vgg-weights", default=None, help="torchvision-format VGG16 state dict (ImageNet conv1-4)")
+    p.add_argument("--no-augment", dest="augment", action="store_false", help="no volume rotation/jitter")
+    p.add_argument("--num-workers", type=int, default=0, help="DataLoader worker processes")
+    p.add_argument("--val-every", type=int, default=1, help="validate every N epochs (0 = never)")
+    p.add_argument("--val-split", default="val", help="the dataset split used for validation")
+    p.add_argument("--checkpoint-every", type=int, default=500, help="also write last.pt every N steps (0: epoch ends)")
+    p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
+    p.add_argument("--export", metavar="CHECKPOINT", default=None,
+                   help="instead of training: write an inference-only fp16 copy of CHECKPOINT to --out")
+    return p
+
+
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser(prog).parse_args(argv)
+    if args.export:
+        dst = export_checkpoint(args.export, args.out)
+        print(f"wrote {dst} ({dst.stat().st_size / 1e6:.1f} MB)")
+        return 0
+    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    config = TrainConfig(**{k: v for k, v in vars(args).items() if k in fields})
+    command = shlex.join(["python", "-m", "mmn", "train"] + argv)
+    result = train(config, command=command)
+    if int(os.environ.get("RANK", "0")) == 0:
+        m = result.metrics
+        line = f"done: {len(result.steps['step'])} steps, {result.triplets_per_second * 60:.0f} triplets/min, " \
+               f"data wait {result.data_wait_share:.0%}"
+        if m.get("last"):
+            last = m["last"]
+            line += (f"; validation recall@1 {last['recall@1']:.3f} (chance {last['chance@1']:.3f}), "
+                     f"recall@5 {last['recall@5']:.3f} (chance {last['chance@5']:.3f})")
+        print(line)
+        print(f"run folder: {result.run_dir}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

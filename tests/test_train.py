@@ -1,0 +1,341 @@
+"""Training, checkpoints, resume, data-parallel replicas and the synthetic triplet set (mmn.train)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from mmn import network, train as T
+from mmn.errors import CheckpointError, ConfigError, MissingFileError
+from mmn.network import PRESETS, MatchNet
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """One intra-op thread: these tests check behaviour, not speed, and on a shared 2-core machine a
+    second thread mostly waits for the first (results do not depend on it: each test is self-consistent)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _data(n=32, num_points=128, seed=0):
+    return T.SyntheticTriplets(n, num_points=num_points, seed=seed, render=32)
+
+
+def _val(num_points=128):
+    return T.SyntheticRetrievalSet(num_groups=2, volumes_per_group=10, num_points=num_points, render=32)
+
+
+def _config(out, **kw):
+    base = dict(data="synthetic", preset="tiny", out=str(out), batch_size=8, epochs=2, progress=False,
+                checkpoint_every=0)
+    base.update(kw)
+    return T.TrainConfig(**base)
+
+
+def _run(out, dataset=None, val_set=None, **kw):
+    return T.train(_config(out, **kw), dataset=dataset or _data(), val_set=_val() if val_set is None else val_set)
+
+
+@pytest.fixture(scope="session")
+def base_run(tmp_path_factory):
+    """Two epochs of 4 steps of the tiny preset, validated each epoch."""
+    return _run(tmp_path_factory.mktemp("base"))
+
+
+# ------------------------------------------------------------------------------------- synthetic data
+def test_synthetic_triplets_follow_the_dataset_interface():
+    ds = _data(20, num_points=64)
+    assert len(ds) == 20
+    item = ds[3]
+    assert item["anchor"].dtype == torch.uint8 and item["anchor"].shape == (3, 128, 128)
+    for key in ("positive", "negative"):
+        assert item[key].dtype == torch.float32 and item[key].shape == (64, 3)
+        real = item[key][(item[key] != 0).any(1)]
+        assert len(real) > 0 and float(real.norm(dim=1).max()) <= 1.05   # 1 m volumes (+ range noise)
+    assert item["volume_id"] == 1 and item["neg_volume_id"] != item["volume_id"]
+    # deterministic, and negatives are redrawn per epoch
+    again = _data(20, num_points=64)[3]
+    assert torch.equal(item["anchor"], again["anchor"]) and torch.equal(item["negative"], again["negative"])
+    negatives = []
+    for epoch in range(6):
+        ds.set_epoch(epoch)
+        negatives.append(tuple(ds[i]["neg_volume_id"] for i in range(len(ds))))
+    assert len(set(negatives)) > 1
+    assert all(ds[i]["neg_volume_id"] != ds[i]["volume_id"] for i in range(len(ds)))
+    # the positive of an anchor is the volume its other view also matches; patches of the views differ
+    assert torch.equal(ds[2]["positive"], ds[3]["positive"])
+    assert not torch.equal(ds[2]["anchor"], ds[3]["anchor"])
+    with pytest.raises(IndexError):
+        ds[20]
+
+
+def test_synthetic_retrieval_set_interface():
+    val = T.SyntheticRetrievalSet(num_groups=3, volumes_per_group=5, patches_per_volume=2, num_points=32, render=32)
+    assert len(val.groups) == 3
+    g = val.groups[1]
+    assert len(g["patches"]) == 10 and len(g["volumes"]) == 5
+    assert np.array_equal(g["true"], np.repeat(np.arange(5), 2))
+    assert val.patches(g["patches"][:3]).shape == (3, 3, 128, 128)
+    assert val.volumes(g["volumes"]).shape == (5, 32, 3)
+    # held out: no validation volume is a training volume
+    train_vol = _data(20, num_points=32).volume(0)
+    assert not any(np.array_equal(train_vol, v) for v in val.volumes(np.arange(15)))
+
+
+def test_augmentation_rotates_about_z_and_clips_the_jitter():
+    g = torch.Generator().manual_seed(0)
+    pts = torch.randn(4, 50, 3, generator=g)
+    pts[:, 40:] = 0                                                   # padding
+    rot = T.augment_volumes(pts, torch.Generator().manual_seed(1), jitter_sigma=0.0)
+    filled = network.fill_zero_padding(pts)
+    # z and the horizontal distance to the axis are kept, the heading changes
+    assert torch.allclose(rot[..., 2], filled[..., 2], atol=1e-6)
+    assert torch.allclose(rot[..., :2].norm(dim=-1), filled[..., :2].norm(dim=-1), atol=1e-5)
+    assert not torch.allclose(rot, filled, atol=1e-3)
+    assert (rot != 0).any(-1).all()                                   # no zero rows left
+    jit = T.augment_volumes(torch.zeros(2, 1000, 3) + 1.0, torch.Generator().manual_seed(2), jitter_sigma=1.0)
+    base = T.augment_volumes(torch.zeros(2, 1000, 3) + 1.0, torch.Generator().manual_seed(2), jitter_sigma=0.0)
+    assert float((jit - base).abs().max()) <= 0.05 + 1e-6             # clipped at 5 cm
+    small = T.augment_volumes(torch.ones(1, 4000, 3), torch.Generator().manual_seed(3))
+    ref = T.augment_volumes(torch.ones(1, 4000, 3), torch.Generator().manual_seed(3), jitter_sigma=0.0)
+    assert float((small - ref).std()) == pytest.approx(0.01, rel=0.1)  # sigma 1 cm
+
+
+# ------------------------------------------------------------------------------------------ outputs
+def test_run_folder_and_checkpoint_round_trip(base_run):
+    run = base_run.run_dir
+    for name in ("config.json", "log.jsonl", "loss_curve.png", "last.pt", "best.pt", "metrics.json"):
+        assert (run / name).exists(), name
+    records = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records if r["kind"] == "step"] == list(range(1, 9))
+    epochs = [r for r in records if r["kind"] == "epoch"]
+    assert len(epochs) == 2 and all("recall@5" in e["val"] and "chance@5" in e["val"] for e in epochs)
+
+    raw = torch.load(run / "last.pt", weights_only=True)              # only tensors / plain containers
+    for key in ("model_state", "model_config", "train_config", "metrics", "command", "seed", "epoch",
+                "step", "optimizer_state", "rng", "history"):
+        assert key in raw, key
+    assert raw["step"] == 8 and raw["epoch"] == 2 and raw["seed"] == 0
+    assert raw["model_config"]["preset"] == "tiny"
+    assert raw["metrics"]["last"]["recall@5"] == epochs[-1]["val"]["recall@5"]
+
+    model, ckpt = T.load_checkpoint(run / "last.pt")
+    assert isinstance(model, MatchNet) and not model.training
+    for k, v in base_run.model.state_dict().items():
+        assert torch.equal(v.cpu(), model.state_dict()[k]), k
+    patches = _val().patches(np.arange(4))
+    np.testing.assert_allclose(model.embed_patches(patches), base_run.model.embed_patches(patches), atol=1e-6)
+
+
+def test_loading_into_another_architecture_raises(base_run, tmp_path):
+    last = base_run.run_dir / "last.pt"
+    other_d = MatchNet(PRESETS["tiny"].replace(descriptor_dim=128))
+    with pytest.raises(CheckpointError, match="descriptor_dim"):
+        T.load_model_state(other_d, last)
+    with pytest.raises(CheckpointError, match="point_width"):
+        T.load_model_state(MatchNet(PRESETS["cpu"]), last)
+    # same declared config but tampered weights: strict loading names the mismatch
+    ckpt = T.read_checkpoint(last)
+    ckpt["model_state"]["image_branch.fc2.weight"] = torch.zeros(3, 3)
+    with pytest.raises(CheckpointError, match="fc2"):
+        T.load_model_state(MatchNet(PRESETS["tiny"]), ckpt)
+    with pytest.raises(MissingFileError):
+        T.load_checkpoint(tmp_path / "none.pt")
+    (tmp_path / "junk.pt").write_bytes(b"\x00" * 100)
+    with pytest.raises(CheckpointError):
+        T.load_checkpoint(tmp_path / "junk.pt")
+    torch.save({"format": "something-else"}, tmp_path / "foreign.pt")
+    with pytest.raises(CheckpointError, match="format"):
+        T.load_checkpoint(tmp_path / "foreign.pt")
+
+
+def test_export_is_small_and_loads(base_run, tmp_path):
+    dst = T.export_checkpoint(base_run.run_dir / "best.pt", tmp_path / "shipped.pt", extra_metrics={"test": {"recall@5": 0.5}})
+    assert dst.stat().st_size < 0.6 * (base_run.run_dir / "best.pt").stat().st_size
+    raw = torch.load(dst, weights_only=True)
+    assert "optimizer_state" not in raw and raw["metrics"]["test"]["recall@5"] == 0.5
+    model, _ = T.load_checkpoint(dst)
+    best, _ = T.load_checkpoint(base_run.run_dir / "best.pt")
+    vols = _val().volumes(np.arange(6))
+    np.testing.assert_allclose(model.embed_volumes(vols), best.embed_volumes(vols), atol=5e-3)
+
+
+def test_evaluate_retrieval_aggregates_over_groups():
+    class Oracle:   # descriptors that put every patch on its true volume, except patch 0 of group 0
+        def __init__(self, val):
+            self.val = val
+
+        def embed_patches(self, patches, batch_size=0):
+            return np.stack([_onehot(_true_of(self.val, p)) for p in patches[:, 0, 0, 0]])
+
+        def embed_volumes(self, vols, batch_size=0):
+            return np.stack([_onehot(int(v[0, 0])) for v in vols])
+
+    class Val:
+        groups = [{"patches": np.arange(4), "volumes": np.arange(10), "true": np.array([0, 1, 2, 3])},
+                  {"patches": np.arange(4, 6), "volumes": np.arange(10, 30), "true": np.array([5, 6])}]
+
+        def patches(self, idx):
+            out = np.zeros((len(idx), 3, 128, 128), np.uint8)
+            out[:, 0, 0, 0] = idx
+            return out
+
+        def volumes(self, idx):
+            out = np.zeros((len(idx), 4, 3), np.float32)
+            out[:, 0, 0] = idx
+            return out
+
+    val = Val()
+    r = T.evaluate_retrieval(Oracle(val), val)
+    assert r["queries"] == 6
+    assert r["recall@1"] == pytest.approx(5 / 6)  # patch 0 points at a volume of another id
+    assert r["chance@1"] == pytest.approx((4 / 10 + 2 / 20) / 6)
+    assert r["chance@5"] == pytest.approx((4 * 5 / 10 + 2 * 5 / 20) / 6)
+
+
+def _onehot(i, n=64):
+    v = np.zeros(n, np.float32)
+    v[i % n] = 1
+    return v
+
+
+def _true_of(val, patch_index):
+    for g in val.groups:
+        where = np.nonzero(g["patches"] == patch_index)[0]
+        if len(where):
+            true_global = g["volumes"][g["true"][where[0]]]
+            return 63 if patch_index == 0 else int(true_global)
+    raise KeyError(patch_index)
+
+
+# --------------------------------------------------------------------------- determinism and resume
+def test_same_seed_same_trajectory_other_seed_differs(base_run, tmp_path):
+    again = _run(tmp_path / "again", max_steps=3, val_set=False)
+    assert again.steps["loss"] == base_run.steps["loss"][:3]
+    other = _run(tmp_path / "other", max_steps=3, seed=1, val_set=False)
+    assert other.steps["loss"] != again.steps["loss"]
+
+
+def test_resume_is_bitwise_equal_to_an_uninterrupted_run(base_run, tmp_path):
+    out = tmp_path / "resumed"
+    first = _run(out, max_steps=3)                        # stops in the middle of epoch 1
+    assert first.steps["step"] == [1, 2, 3] and not first.epochs
+    with pytest.raises(ConfigError, match="already holds a run"):
+        _run(out)
+    with pytest.raises(ConfigError, match="lr"):          # resuming with another configuration
+        _run(out, resume=True, lr=0.5)
+    idle = _run(out, resume=True, max_steps=3)            # already there: nothing to do, nothing changes
+    assert idle.steps["step"] == [1, 2, 3] and T.read_checkpoint(out / "last.pt")["epoch_batch"] == 3
+    second = _run(out, resume=True, max_steps=6)          # through the epoch boundary, stops in epoch 2
+    third = _run(out, resume=True)                        # to the end
+    assert third.steps["loss"] == base_run.steps["loss"]
+    assert [e["val"] for e in third.epochs] == [e["val"] for e in base_run.epochs]
+    assert [e["train_loss"] for e in third.epochs] == [e["train_loss"] for e in base_run.epochs]
+    assert T.parameter_hash(third.model) == T.parameter_hash(base_run.model)
+    for k, v in base_run.model.state_dict().items():      # buffers too (batch-norm statistics)
+        assert torch.equal(v, third.model.state_dict()[k]), k
+    steps_logged = [json.loads(l)["step"] for l in (out / "log.jsonl").read_text().splitlines()
+                    if json.loads(l)["kind"] == "step"]
+    assert steps_logged == list(range(1, 9))
+    ckpt = T.read_checkpoint(out / "last.pt")
+    assert len(ckpt["commands"]) == 3 and second.steps["step"][-1] == 6   # the idle resume wrote nothing
+    # nothing left to do: resuming a finished run changes nothing
+    fourth = _run(out, resume=True)
+    assert T.parameter_hash(fourth.model) == T.parameter_hash(base_run.model)
+
+
+def test_overwrite_starts_afresh(base_run, tmp_path):
+    out = tmp_path / "fresh"
+    _run(out, max_steps=2, val_set=False)
+    res = _run(out, max_steps=3, overwrite=True, val_set=False)
+    assert res.steps["loss"] == base_run.steps["loss"][:3]
+    assert not (out / "best.pt").exists()
+
+
+def test_hard_negatives_and_cli(tmp_path, capsys):
+    out = tmp_path / "cli"
+    rc = T.main(["--data", "synthetic:24", "--preset", "tiny", "--out", str(out), "--batch-size", "8",
+                 "--max-steps", "2", "--hard-negatives", "--val-every", "0", "--no-progress"])
+    assert rc == 0
+    assert "done: 2 steps" in capsys.readouterr().out
+    ckpt = T.read_checkpoint(out / "last.pt")
+    assert ckpt["train_config"]["hard_negatives"] and "--hard-negatives" in ckpt["command"]
+    assert all(math.isfinite(x) for x in ckpt["history"]["steps"][:, 2].tolist())
+    assert (out / "loss_curve.png").stat().st_size > 1000
+    with pytest.raises(MissingFileError):
+        T.main(["--data", str(tmp_path / "no-dataset"), "--out", str(tmp_path / "x"), "--no-progress"])
+
+
+def test_vgg_weights_are_used_and_recorded(tmp_path):
+    g = torch.Generator().manual_seed(0)
+    chans = [3, 64, 64, 128, 128, 256, 256, 256, 512, 512, 512]
+    state = {}
+    for (name, index), c_in, c_out in zip(network.TORCHVISION_VGG16_INDEX.items(), chans[:-1], chans[1:]):
+        state[f"features.{index}.weight"] = torch.randn(c_out, c_in, 3, 3, generator=g) * 0.05
+        state[f"features.{index}.bias"] = torch.zeros(c_out)
+    path = tmp_path / "vgg16.pth"
+    torch.save(state, path)
+    small = PRESETS["paper"].replace(patch_size=32, num_points=32, input_tnet=False, feature_tnet=False)
+    old = network.PRESETS["paper"]
+    network.PRESETS["paper"] = small           # the paper's VGG widths at a size CI can afford
+    try:
+        res = T.train(_config(tmp_path / "vgg", preset="paper", vgg_weights=str(path), max_steps=1, batch_size=2),
+                      dataset=_data(8, num_points=32), val_set=False)
+    finally:
+        network.PRESETS["paper"] = old
+    model, ckpt = T.load_checkpoint(tmp_path / "vgg" / "last.pt")
+    assert ckpt["model_config"]["input_norm"] == "torchvision" == model.image_branch.input_norm
+    assert ckpt["model_config"]["image_weights"] == "vgg16.pth"
+    # one Adam step at 6e-5 moves the loaded conv weights by at most ~lr per weight
+    diff = (model.image_branch.convs["conv1_1"].weight.detach() - state["features.0.weight"]).abs().max()
+    assert 0 < float(diff) <= 2 * T.PAPER_LEARNING_RATE
+    assert res.config.lr == T.PAPER_LEARNING_RATE
+
+
+# ---------------------------------------------------------------------------------- learning signal
+def test_tiny_preset_learns_on_the_synthetic_set(tmp_path):
+    """A learning signal, not a timing: recall@5 well above chance after a bounded number of steps."""
+    val = T.SyntheticRetrievalSet(num_groups=4, volumes_per_group=40, num_points=128, render=32)
+    res = T.train(_config(tmp_path / "learn", batch_size=32, epochs=16, val_every=16),
+                  dataset=_data(400, num_points=128), val_set=val)
+    r = res.epochs[-1]["val"]
+    assert r["chance@5"] == pytest.approx(5 / 40)
+    assert r["recall@5"] >= 3 * r["chance@5"], r
+    assert r["recall@1"] >= 2 * r["chance@1"], r
+    loss = res.steps["loss"]
+    assert np.mean(loss[-20:]) < np.mean(loss[:20]) - 0.1
+
+
+# --------------------------------------------------------------------------------- data parallel
+def test_two_process_data_parallel_replicas_stay_identical(tmp_path):
+    out = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MMN_PROGRESS": "0"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           "-m", "mmn.train", "--data", "synthetic:48", "--preset", "tiny", "--out", str(out),
+           "--batch-size", "4", "--max-steps", "4", "--val-every", "0", "--no-progress"]
+    proc = subprocess.run(cmd, cwd=Path(__file__).resolve().parents[1], env=env, capture_output=True,
+                          text=True, timeout=240)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    rep = json.loads((out / "replicas.json").read_text())
+    assert rep["world_size"] == 2 and rep["step"] == 4
+    assert len(rep["parameter_sha256"]) == 2 and rep["identical"]
+    model, ckpt = T.load_checkpoint(out / "last.pt")
+    assert T.parameter_hash(model) == rep["parameter_sha256"][0]
+    assert ckpt["world_size"] == 2
+    torch.manual_seed(T.derive_seed(0, "init"))
+    init = MatchNet(PRESETS["tiny"])
+    assert T.parameter_hash(init) != rep["parameter_sha256"][0]      # the replicas did train
+    # 4 steps x 2 ranks x 4 triplets: the log holds rank 0's steps only
+    steps = [json.loads(l) for l in (out / "log.jsonl").read_text().splitlines()]
+    assert [s["step"] for s in steps if s["kind"] == "step"] == [1, 2, 3, 4]
