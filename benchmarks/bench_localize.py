@@ -2,8 +2,11 @@
 
     python benchmarks/bench_localize.py            # ~4 minutes on 2 cores
     python benchmarks/bench_localize.py --quick    # ~1 minute, fewer frames
+    python benchmarks/bench_localize.py --quick --real [--world DIR] [--checkpoint PT]
 
-Three parts, all on synthetic data with a known camera pose (``mmn.localize.synthetic_*``):
+Three parts on synthetic data with a known camera pose (``mmn.localize.synthetic_*``), and with
+``--real`` a fourth on real test frames of a world (time per frame per estimator and K, the
+top-K search, building a SIFT map, describing a query with SIFT):
 
 1. Outlier ratio sweep (500 correspondences, correct 2D keypoints paired with wrong 3D points):
    the paper's EPnP-RANSAC at several iteration budgets vs MAGSAC (USAC + P3P + LO + LM).
@@ -112,10 +115,66 @@ def chance_consensus(frames: int) -> None:
         print(f"| {k} | {300 * k} | {np.median(inl):.0f} | {max(inl)} | {ok}/{frames} |")
 
 
+def real_frames(path, preset: str, seed: int, checkpoint, frames: int) -> None:
+    """Time per frame on real test frames of a world: per estimator and K, honest protocol
+    (descriptors from the checkpoint), plus retrieval, SIFT-map building and query SIFT."""
+    import torch
+
+    from mmn.demo import resolve_checkpoint
+    from mmn.retrieval import embed_test_data, top_k
+    from mmn.train import load_checkpoint
+    from mmn.world import World
+
+    torch.set_num_threads(2)
+    info = L.resolve_dataset(path, preset, seed)
+    model, _ = load_checkpoint(resolve_checkpoint(checkpoint))
+    print(f"\n## 4. Real test frames ({info.world_path.name}, held-out traversal, {frames} frames)\n")
+    t0 = time.perf_counter()
+    sd = next(embed_test_data(model, info.root, frame_stride=1, show_progress=False,
+                              cache_dir=info.root / "cache" / "descriptors"))
+    print(f"embedding submap {sd.submap} ({sd.num_volumes} volumes, {len(sd.queries)} images, "
+          f"{sum(len(p) for p in sd.patch_desc)} patches; cached: {sd.from_cache}): "
+          f"{time.perf_counter() - t0:.1f} s")
+    t0 = time.perf_counter()
+    q0 = sd.queries[0]
+    smap = L.build_sift_map(World(info.world_path), sd.run, sd.submap, sd.points3d, q0.image_size,
+                            q0.points3d_true)
+    print(f"SIFT map of the submap: {time.perf_counter() - t0:.1f} s ({smap.views} mapping images, "
+          f"{len(smap)} descriptors on {smap.keypoints_described} of {sd.num_volumes} keypoints)")
+    qs = list(zip(sd.queries, sd.patch_desc))[:frames]
+    t0 = time.perf_counter()
+    for q, _ in qs:
+        L.query_sift_descriptors(q)
+    print(f"query SIFT descriptors: {1000 * (time.perf_counter() - t0) / len(qs):.0f} ms per image")
+    print("\n| estimator | sampler | K | candidates | top-K search | PnP median | PnP mean | success |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|")
+    for est, sampler in (("epnp", "uniform"), ("magsac", "uniform"), ("magsac", "prosac")):
+        for k in (1, 3, 5, 10):
+            times, search, cands, ok = [], [], [], 0
+            st = L.get_settings("paper", k=k, sampler=sampler)
+            for q, pd in qs:
+                t1 = time.perf_counter()
+                idx, dist = top_k(pd, sd.volume_desc, k)
+                search.append(time.perf_counter() - t1)
+                r = L.localize_test_query(q, pd, sd.volume_desc, protocols=("honest",),
+                                          estimators=(est,), settings=st)[0]
+                times.append(r.time_s)
+                cands.append(r.num_correspondences)
+                ok += r.success()
+            print(f"| {est} | {sampler} | {k} | {np.mean(cands):.0f} | {1000 * np.mean(search):.1f} ms | "
+                  f"{1000 * np.median(times):.0f} ms | {1000 * np.mean(times):.0f} ms | {ok}/{len(qs)} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer frames (about a minute)")
     ap.add_argument("--frames", type=int, default=None, help="frames per cell")
+    ap.add_argument("--real", action="store_true",
+                    help="also time real test frames of a world (needs a checkpoint)")
+    ap.add_argument("--world", default=None, help="world or dataset folder for --real (default: --preset)")
+    ap.add_argument("--preset", default="small")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--checkpoint", default=None, help="for --real (default: the shipped one)")
     args = ap.parse_args()
     frames = args.frames or (5 if args.quick else 20)
     import cv2
@@ -125,6 +184,8 @@ def main() -> None:
     outlier_sweep(max(3, frames // 2), args.quick)
     query_sweep(frames)
     chance_consensus(frames)
+    if args.real:
+        real_frames(args.world, args.preset, args.seed, args.checkpoint, frames)
     print(f"\ntotal {time.perf_counter() - t0:.0f} s")
 
 

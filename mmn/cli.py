@@ -17,6 +17,7 @@ STAGES = {
     "train": ("mmn.train", "train 2D3D-MatchNet (single process or torchrun)"),
     "evaluate": ("mmn.localize", "top-K recall and camera localisation on the held-out data"),
     "demo": ("mmn.demo", "the whole pipeline on one world, end to end"),
+    "failures": ("mmn.failures", "failure analysis of the localisation (per class, per cause, Fig. 9)"),
     "exercises": ("mmn.exercises", "strip notebook solutions for students, or check a notebook"),
 }
 

@@ -32,6 +32,17 @@ correspondences by PnP inside RANSAC. This module holds the pure, data-free core
   :func:`plot_success_curves` and :func:`format_table` turn records into the paper's metrics, its
   Fig. 8 curves and a Table I-style table.
 
+* The evaluation driver (notebook 06, ``python -m mmn evaluate``): :func:`evaluate` runs every
+  protocol and estimator on the same query images of a dataset's held-out traversal (descriptors
+  embedded once per submap, optionally cached), returning an :class:`Evaluation` with the frame
+  records, the recall of the same frames, a per-traversal Table I (:meth:`Evaluation.table`),
+  Fig. 8 curves and the demo's ``results.json`` (:meth:`Evaluation.results`).
+  :class:`LocalizationSettings` (named in :data:`SETTINGS`) holds the choices that use no ground
+  truth: K, PROSAC ordering, Lowe's ratio test, mutual nearest neighbours, the inlier threshold.
+* ``sift_map``, the traditional baseline: :func:`build_sift_map` attaches SIFT descriptors from
+  the *mapping* traversals' images to the submap's 3D keypoints; the query's SIFT descriptors are
+  matched to them with top-K (:func:`sift_map_topk`) and localised like ``honest``.
+
 Frames: PnP works in OpenCV's camera frame, which is the kit's *image frame* (x right, y down,
 z forward); the kit's *camera frame* is x forward, y right, z down, and ``G_camera_image`` maps the
 former into the latter. :func:`camera_pose_from_pnp` converts a PnP result into ``T_world_camera``.
@@ -40,6 +51,7 @@ former into the latter. :func:`camera_pose_from_pnp` converts a PnP result into 
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -61,6 +73,11 @@ GATES = (PAPER_GATE, (5.0, 10.0), (2.0, 5.0), (0.5, 2.0))
 AUTHORS_EULER_GATE_RAD = 0.8
 
 PROTOCOLS = ("honest", "paper", "oracle", "random")
+#: Every protocol the evaluation driver runs: the four above and the traditional SIFT map baseline
+#: (its candidates come from SIFT descriptors, :func:`sift_map_topk`; otherwise as ``honest``).
+ALL_PROTOCOLS = PROTOCOLS + ("sift_map",)
+#: Protocols that never use ground truth (the filters of :class:`LocalizationSettings` apply).
+HONEST_PROTOCOLS = ("honest", "random", "sift_map")
 #: Protocols that use ground truth to choose correspondences (labelled as such in every table).
 ORACLE_PROTOCOLS = ("paper", "oracle")
 PROTOCOL_LABELS = {
@@ -480,7 +497,8 @@ def random_topk(num_patches: int, num_volumes: int, k: int, seed: int = 0, dim: 
 def build_correspondences(protocol: str, topk_idx: np.ndarray | None, topk_dist: np.ndarray | None,
                           kp2d: np.ndarray, kp3d: np.ndarray, gt_pairs: np.ndarray | None = None, *,
                           k: int | None = None, ratio: float | None = None, seed: int = 0,
-                          key: Any = 0, min_pairs: int = MIN_CORRESPONDENCES) -> Correspondences:
+                          key: Any = 0, min_pairs: int = MIN_CORRESPONDENCES,
+                          mask: np.ndarray | None = None) -> Correspondences:
     """Putative correspondences of one query image under ``protocol`` (see the module docstring).
 
     ``topk_idx`` (P, K') volume indices and ``topk_dist`` (P, K') squared descriptor distances of
@@ -490,11 +508,14 @@ def build_correspondences(protocol: str, topk_idx: np.ndarray | None, topk_dist:
     to the others it only labels rows ``correct``). ``k`` uses the first ``k`` columns (default
     all; for ``random``, the number of random candidates, default K'). ``ratio`` is an optional
     no-ground-truth filter for ``honest``/``random``: keep a patch only when its best distance is
-    below ``ratio`` times its second (Lowe's test on L2 distances); off by default. ``seed`` and
-    ``key`` seed the ``random`` descriptors.
+    below ``ratio`` times its second (Lowe's test on L2 distances); off by default. ``mask``
+    (P, K') bool keeps only some candidates (another no-ground-truth filter, e.g.
+    :func:`mutual_mask`; ``honest``/``sift_map``). ``seed`` and ``key`` seed the ``random``
+    descriptors. ``sift_map`` works as ``honest`` on the candidates of the SIFT map
+    (:func:`sift_map_topk`).
     """
-    if protocol not in PROTOCOLS:
-        raise ConfigError(f"unknown protocol {protocol!r}; choose one of {PROTOCOLS}")
+    if protocol not in ALL_PROTOCOLS:
+        raise ConfigError(f"unknown protocol {protocol!r}; choose one of {ALL_PROTOCOLS}")
     kp2d = _points(kp2d, 2, "kp2d")
     kp3d = _points(kp3d, 3, "kp3d")
     P, M = len(kp2d), len(kp3d)
@@ -515,7 +536,7 @@ def build_correspondences(protocol: str, topk_idx: np.ndarray | None, topk_dist:
         if k is not None:
             topk_idx, topk_dist = topk_idx[:, :int(k)], topk_dist[:, :int(k)]
 
-    if protocol in ("honest", "random"):
+    if protocol in HONEST_PROTOCOLS:
         keep_patch = np.ones(P, bool)
         if ratio is not None:
             if topk_dist.shape[1] < 2:
@@ -529,6 +550,11 @@ def build_correspondences(protocol: str, topk_idx: np.ndarray | None, topk_dist:
         rank = np.tile(np.arange(Kc), P)
         dist = topk_dist.ravel().astype(np.float64)
         sel = np.repeat(keep_patch, Kc)
+        if mask is not None and protocol != "random":
+            mask = np.asarray(mask, bool)
+            if mask.shape[0] != P or mask.shape[1] < Kc:
+                raise ConfigError(f"mask must have shape ({P}, >= {Kc}), got {mask.shape}")
+            sel &= mask[:, :Kc].ravel()
         patch, volume, rank, dist = patch[sel], volume[sel], rank[sel], dist[sel]
         corr = _make(protocol, kp2d, kp3d, patch, volume, rank, dist, gt, M)
         return corr
@@ -895,6 +921,518 @@ def format_table(summaries: Mapping[Any, Mapping[str, Any]], markdown: bool = Tr
     return "\n".join([fmt_row(header), fmt_row(["-" * w for w in widths]), *map(fmt_row, rows), note])
 
 
+# ==================================================================== no-ground-truth filters
+def mutual_mask(patch_desc: np.ndarray, volume_desc: np.ndarray, topk_idx: np.ndarray,
+                k_back: int = 1) -> np.ndarray:
+    """(P, K) bool: candidate (patch p, volume v) is kept when p is among the ``k_back`` nearest
+    patches of v as well (mutual nearest neighbours; uses descriptors only, no ground truth)."""
+    from .retrieval import pairwise_sq_distances
+
+    idx = np.asarray(topk_idx, np.int64)
+    P = len(idx)
+    if P == 0 or idx.shape[1] == 0 or len(volume_desc) == 0:
+        return np.zeros(idx.shape, bool)
+    d = pairwise_sq_distances(patch_desc, volume_desc)                    # (P, M)
+    kb = min(int(k_back), P)
+    # the kb-th smallest distance of every volume column: p is within v's kb nearest patches
+    kth = np.partition(d, kb - 1, axis=0)[kb - 1]                          # (M,)
+    return np.take_along_axis(d, idx, 1) <= kth[idx]
+
+
+# ================================================================================ the settings
+@dataclass(frozen=True)
+class LocalizationSettings:
+    """How putative correspondences become a pose; every option uses descriptors only.
+
+    ``k``: candidates per patch (the paper's 5). ``sampler``: ``"prosac"`` tries the candidates
+    with the smallest descriptor distance first (MAGSAC only; EPnP samples uniformly).
+    ``ratio``: Lowe's ratio test on the patch's first two candidate distances (None: off).
+    ``mutual_k``: keep a candidate only when the patch is among the volume's ``mutual_k`` nearest
+    patches (None: off). ``reproj_px``: the RANSAC inlier threshold; None keeps the estimator's
+    (the paper's 8 px), ``"scaled"`` uses 8 px times fx / 400 (the paper's threshold at this
+    camera's resolution). The filters apply to the no-ground-truth protocols (honest, random,
+    sift_map); the oracle protocols take every pair they are given.
+    """
+
+    k: int = 5
+    sampler: str = "uniform"
+    ratio: float | None = None
+    mutual_k: int | None = None
+    reproj_px: float | str | None = None
+    iterations: int | None = None
+    min_inliers: int | None = None
+
+    def reproj_for(self, K: np.ndarray) -> float | None:
+        if self.reproj_px == "scaled":
+            return 8.0 * float(np.asarray(K)[0, 0]) / 400.0
+        return None if self.reproj_px is None else float(self.reproj_px)
+
+    def estimator_options(self, estimator: str, K: np.ndarray) -> dict:
+        opts = {"reproj_px": self.reproj_for(K), "iterations": self.iterations,
+                "min_inliers": self.min_inliers}
+        if estimator == "magsac":
+            opts["sampler"] = self.sampler
+        return {k: v for k, v in opts.items() if v is not None}
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+#: Named settings. ``paper``: the authors' (top-5, every candidate, uniform sampling, 8 px).
+#: ``kit``: the kit's default, chosen on the validation slice (the test submaps of the mapping
+#: traversals, never the held-out traversal) -- see notebook 06 and the evaluation report.
+SETTINGS: dict[str, LocalizationSettings] = {
+    "paper": LocalizationSettings(),
+    "kit": LocalizationSettings(k=5, sampler="prosac"),
+}
+DEFAULT_SETTINGS = "kit"
+
+
+def get_settings(settings: str | LocalizationSettings | Mapping | None = None, **overrides) -> LocalizationSettings:
+    """A :class:`LocalizationSettings` from a name in :data:`SETTINGS`, a dict, or as given."""
+    if settings is None:
+        settings = DEFAULT_SETTINGS
+    if isinstance(settings, str):
+        if settings not in SETTINGS:
+            raise ConfigError(f"unknown localisation settings {settings!r}; choose one of {sorted(SETTINGS)}")
+        settings = SETTINGS[settings]
+    elif isinstance(settings, Mapping):
+        settings = LocalizationSettings(**settings)
+    overrides = {k: v for k, v in overrides.items() if v is not None}
+    if overrides:
+        from dataclasses import replace
+
+        settings = replace(settings, **overrides)
+    if settings.k < 1 or settings.sampler not in ("uniform", "prosac"):
+        raise ConfigError(f"bad localisation settings {settings}: need k >= 1, sampler uniform/prosac")
+    return settings
+
+
+# ================================================================================ the SIFT map
+@dataclass
+class SiftMap:
+    """The traditional baseline's map of one test submap: SIFT descriptors from the mapping
+    traversals' images attached to the submap's 3D keypoints.
+
+    ``descriptors`` (R, 128) float32, ``keypoint`` (R,) the 3D keypoint (row of the submap's
+    ``points3d``) each descriptor describes; one row per (keypoint, mapping view). ``views`` counts
+    the mapping images used, ``registered`` tells whether the mapping images were placed with the
+    world's true poses (``"truth"``) or with their INS (``"ins"``).
+    """
+
+    descriptors: np.ndarray
+    keypoint: np.ndarray
+    views: int
+    runs: list
+    registered: str
+
+    def __len__(self) -> int:
+        return int(len(self.keypoint))
+
+    @property
+    def keypoints_described(self) -> int:
+        return int(len(np.unique(self.keypoint)))
+
+
+@dataclass(frozen=True)
+class SiftMapConfig:
+    """How the SIFT map is built (see :func:`build_sift_map`)."""
+
+    max_views_per_run: int = 8          # mapping images per traversal and camera, evenly spaced
+    min_keypoints_in_view: int = 20     # a mapping image must see this many 3D keypoints
+    max_depth_m: float = 40.0
+    match_radius_px: float = 3.0        # nearest detected SIFT keypoint to the projection (paper's rule)
+    use_truth: bool = True              # register the mapping images with the true poses when known
+
+
+def _sift_descriptors(grey: np.ndarray, kp: np.ndarray | None = None, mask=None, detector=None):
+    """(keypoints (N, 4) u, v, scale, orientation; descriptors (N, 128) float32): detected when
+    ``kp`` is None, else computed at the given keypoints (scale = sigma / 1.6, as the kit stores)."""
+    import cv2
+
+    from .keypoints import SIFT_BASE_SIGMA, SiftConfig
+
+    sift = detector if detector is not None else SiftConfig().create()
+    if kp is None:
+        m = None if mask is None else (np.asarray(mask) > 0).astype(np.uint8)
+        kps, desc = sift.detectAndCompute(grey, m)
+    else:
+        kp = np.asarray(kp, np.float64).reshape(-1, 4)
+        kps = [cv2.KeyPoint(float(u), float(v), float(2 * SIFT_BASE_SIGMA * s), float(a), 0, 0, i)
+               for i, (u, v, s, a) in enumerate(kp)]
+        if not kps:
+            return np.zeros((0, 4)), np.zeros((0, 128), np.float32)
+        kps, desc = sift.compute(grey, kps)
+    if not kps or desc is None:
+        return np.zeros((0, 4)), np.zeros((0, 128), np.float32)
+    arr = np.array([(k.pt[0], k.pt[1], k.size / (2 * SIFT_BASE_SIGMA), k.angle, k.class_id) for k in kps])
+    desc = np.asarray(desc, np.float32)
+    if kp is not None:  # OpenCV may drop keypoints at the border: put rows back in the given order
+        out = np.full((len(kp), 128), np.nan, np.float32)
+        out[arr[:, 4].astype(np.int64)] = desc
+        return kp[:, :4], out
+    return arr[:, :4], desc
+
+
+def query_sift_descriptors(query) -> np.ndarray:
+    """(P, 128) SIFT descriptors of a :class:`mmn.dataset.TestQuery`'s keypoints (NaN rows where
+    OpenCV could not describe one)."""
+    from .keypoints import to_grey
+
+    if len(query.keypoints) == 0:
+        return np.zeros((0, 128), np.float32)
+    return _sift_descriptors(to_grey(query.image()), query.keypoints[:, :4])[1]
+
+
+def build_sift_map(world, run: str, submap: int, points3d: np.ndarray, image_size: tuple[int, int],
+                   points3d_true: np.ndarray | None = None, config: SiftMapConfig | None = None,
+                   mapping_runs: Sequence[str] | None = None) -> SiftMap:
+    """The SIFT map of test submap ``submap`` of ``run`` (see :class:`SiftMap`).
+
+    For every mapping traversal (every run but ``run``) and camera, the images whose camera sees at
+    least ``min_keypoints_in_view`` of the submap's 3D keypoints within ``max_depth_m`` are found
+    from the poses alone; ``max_views_per_run`` of them, evenly spaced in time, are used. In each,
+    SIFT keypoints are detected (OpenCV, the kit's settings) and every visible 3D keypoint takes the
+    descriptor of the nearest detected SIFT keypoint within ``match_radius_px`` of its projection
+    (the paper's correspondence rule). Visibility: the world's depth image when registered with the
+    truth, else a z-buffer of the submap's Lidar points.
+
+    Registration (a decision, documented): with ``use_truth`` and a synthetic world the mapping
+    images are placed with their TRUE poses relative to the submap's true frame -- an idealised,
+    perfectly registered SIFT map (a real one is built from the same images by SfM, so its 2D-3D
+    associations are self-consistent; INS drift between traversals would otherwise blur the
+    association, making the baseline weaker than a real one). The query side stays honest: its
+    SIFT descriptors are matched to the map's with top-K, no ground truth.
+    """
+    from .keypoints import SiftConfig, to_grey, valid_pixel_mask
+    from .lidar_map import load_map
+    from .mining import depth_buffer, is_occluded, nearest_within, visible_in_depth_map, zbuffer_depth_at
+
+    cfg = config or SiftMapConfig()
+    lmap = load_map(world.path / "maps" / run)
+    entry = lmap.submaps[int(submap)]
+    truth_ok = (cfg.use_truth and points3d_true is not None and entry.get("origin_true") is not None
+                and np.all(np.isfinite(points3d_true)))
+    X = np.asarray(points3d_true if truth_ok else points3d, np.float64)
+    origin = np.asarray(entry["origin_true"] if truth_ok else entry["origin"], np.float64)
+    inv_origin = invert_se3(origin)
+    runs = [r for r in (mapping_runs or world.runs) if r != run]
+    sift = SiftConfig().create()
+    descs, kps_idx, views = [], [], 0
+    zbuf_points = None
+    if len(X) == 0:
+        return SiftMap(np.zeros((0, 128), np.float32), np.zeros(0, np.int64), 0, runs,
+                       "truth" if truth_ok else "ins")
+    for mrun in runs:
+        rc = world.run(mrun)
+        truth = world.truth(mrun) if truth_ok else None
+        ins = truth.ins_true if truth_ok else rc.ins
+        for cam in rc.cameras:
+            ts = rc.timestamps(cam)
+            t0, t1 = ins.time_range
+            ts = ts[(ts >= t0) & (ts <= t1)]
+            if len(ts) == 0:
+                continue
+            T = inv_origin @ ins.poses_at(ts) @ rc.rig.T_ins_camera(cam)        # T_submap_camera
+            model = rc.camera_model(cam)
+            # how many keypoints each frame sees (poses only): in front, within range, in the image
+            T_ic = np.linalg.inv(T @ model.G_camera_image)                       # image <- submap
+            q = np.einsum("nij,mj->nmi", T_ic[:, :3, :3], X) + T_ic[:, None, :3, 3]
+            z = q[..., 2]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                u = model.K[0, 0] * q[..., 0] / z + model.K[0, 2]
+                v = model.K[1, 1] * q[..., 1] / z + model.K[1, 2]
+            h, w = size = tuple(int(x) for x in image_size)
+            with np.errstate(invalid="ignore"):
+                seen = ((z > 0.5) & (z < cfg.max_depth_m) & (u >= 0) & (u <= w - 1)
+                        & (v >= 0) & (v <= h - 1))
+            cand = np.flatnonzero(seen.sum(1) >= cfg.min_keypoints_in_view)
+            if len(cand) == 0:
+                continue
+            pick = cand[np.unique(np.round(np.linspace(0, len(cand) - 1,
+                                                       min(cfg.max_views_per_run, len(cand)))).astype(int))]
+            mask = valid_pixel_mask(model, size)
+            for f in pick:
+                img = rc.image(cam, ts[f])
+                kp2, d2 = _sift_descriptors(to_grey(img), mask=mask, detector=sift)
+                views += 1
+                vis = np.flatnonzero(seen[f])
+                uv = np.c_[u[f, vis], v[f, vis]]
+                if truth_ok:
+                    ok = visible_in_depth_map(truth.image_depth(cam, ts[f]), uv, z[f, vis])
+                else:
+                    if zbuf_points is None:
+                        sm = lmap.load_submap(int(submap))
+                        zbuf_points = (np.concatenate([sm.points, sm.ground_points])
+                                       if sm.ground_points is not None else sm.points).astype(np.float64)
+                    qz = zbuf_points @ T_ic[f, :3, :3].T + T_ic[f, :3, 3]
+                    with np.errstate(divide="ignore", invalid="ignore"):
+                        uvz = np.c_[model.K[0, 0] * qz[:, 0] / qz[:, 2] + model.K[0, 2],
+                                    model.K[1, 1] * qz[:, 1] / qz[:, 2] + model.K[1, 2]]
+                    zb = depth_buffer(uvz, qz[:, 2], size, model.K[0, 0])
+                    ok = ~is_occluded(zbuffer_depth_at(zb, uv), z[f, vis], 0.3, 0.0)
+                vis, uv = vis[ok], uv[ok]
+                nn, _ = nearest_within(uv, kp2[:, :2], cfg.match_radius_px)
+                hit = nn >= 0
+                descs.append(d2[nn[hit]])
+                kps_idx.append(vis[hit])
+    if descs:
+        D = np.concatenate(descs).astype(np.float32)
+        kidx = np.concatenate(kps_idx).astype(np.int64)
+    else:
+        D, kidx = np.zeros((0, 128), np.float32), np.zeros(0, np.int64)
+    return SiftMap(D, kidx, views, runs, "truth" if truth_ok else "ins")
+
+
+def sift_map_topk(query_desc: np.ndarray, sift_map: SiftMap, num_keypoints: int, k: int):
+    """Top-``k`` distinct 3D keypoints per query descriptor: (idx (P, k), squared dist (P, k)).
+
+    A keypoint's distance is its nearest map descriptor's. Keypoints without any descriptor can
+    never be candidates; a patch with fewer than ``k`` described keypoints gets fewer (the rest
+    padded with its last candidate repeated at infinite distance is avoided: the columns are cut
+    to the smallest count). Query rows OpenCV could not describe (NaN) get no candidates.
+    """
+    from .retrieval import pairwise_sq_distances
+
+    P = len(query_desc)
+    if P == 0 or len(sift_map) == 0:
+        return np.zeros((P, 0), np.int64), np.zeros((P, 0))
+    qd = np.nan_to_num(np.asarray(query_desc, np.float64), nan=0.0)
+    d = pairwise_sq_distances(qd, sift_map.descriptors)                    # (P, R)
+    per_kp = np.full((P, int(num_keypoints)), np.inf)
+    # the nearest descriptor of each keypoint: min over its rows
+    order = np.argsort(sift_map.keypoint, kind="stable")
+    kp_sorted = sift_map.keypoint[order]
+    starts = np.r_[0, np.flatnonzero(np.diff(kp_sorted)) + 1]
+    mins = np.minimum.reduceat(d[:, order], starts, axis=1)
+    per_kp[:, kp_sorted[starts]] = mins
+    kk = min(int(k), len(starts))
+    idx = np.argsort(per_kp, axis=1, kind="stable")[:, :kk]
+    dist = np.take_along_axis(per_kp, idx, 1)
+    bad = ~np.isfinite(np.asarray(query_desc, np.float64)).all(1)
+    dist[bad] = np.inf
+    return idx.astype(np.int64), dist
+
+
+# ============================================================================ evaluation driver
+@dataclass
+class Evaluation:
+    """Every frame record of one evaluation run (all protocols and estimators on the same frames),
+    the retrieval recall of the same frames, and what was run (``info``)."""
+
+    records: list
+    recall: dict
+    info: dict
+
+    def select(self, protocol: str | None = None, estimator: str | None = None) -> list:
+        return [r for r in self.records if (protocol is None or r.protocol == protocol)
+                and (estimator is None or r.estimator == estimator)]
+
+    @property
+    def estimators(self) -> list[str]:
+        return list(self.info["estimators"])
+
+    @property
+    def protocols(self) -> list[str]:
+        return list(self.info["protocols"])
+
+    def summary(self, protocol: str, estimator: str | None = None) -> dict:
+        return summarize(self.select(protocol, estimator or self.estimators[0]))
+
+    def summaries(self, estimator: str | None = None) -> dict[str, dict]:
+        """``{protocol: summary}`` for one estimator (default: the first)."""
+        return {p: self.summary(p, estimator) for p in self.protocols}
+
+    def table(self, estimator: str | None = None, markdown: bool = True, by_traversal: bool = True) -> str:
+        """A Table I-style table: one row per (traversal, protocol), then the totals."""
+        est = estimator or self.estimators[0]
+        rows = {}
+        recs = self.select(estimator=est)
+        trav = sorted({r.frame.get("traversal") for r in recs})
+        if by_traversal and len(trav) > 1:
+            for (t, p), g in group_records(recs, ("traversal", "protocol")).items():
+                rows[(t, PROTOCOL_SHORT.get(p, p))] = summarize(g)
+        for p in self.protocols:
+            rows[("all" if len(trav) > 1 else (trav[0] if trav else "-"), PROTOCOL_SHORT.get(p, p))] = \
+                self.summary(p, est)
+        return format_table(rows, markdown=markdown)
+
+    def plot_curves(self, estimator: str | None = None, **kwargs):
+        est = estimator or self.estimators[0]
+        return plot_success_curves({PROTOCOL_SHORT.get(p, p): self.select(p, est) for p in self.protocols},
+                                   title=kwargs.pop("title", f"{est}: ratio of localised frames"), **kwargs)
+
+    def results(self, estimator: str | None = None) -> dict:
+        """The demo's ``results.json`` content: ``{"protocols": {protocol: summary}, ...}``."""
+        est = estimator or self.estimators[0]
+        out = {"protocols": self.summaries(est), "estimator": est,
+               "by_estimator": {e: self.summaries(e) for e in self.estimators},
+               "recall": self.recall, "info": self.info}
+        return _finite(json.loads(json.dumps(out, default=_json_default)))
+
+    def records_json(self) -> list[dict]:
+        return [r.to_dict() for r in self.records]
+
+
+PROTOCOL_SHORT = {"honest": "honest", "paper": "paper (oracle-filtered)", "oracle": "oracle (GT pairs)",
+                  "random": "random descriptors", "sift_map": "SIFT map"}
+
+
+def _finite(o):
+    """NaN and infinities -> None, recursively (strict JSON)."""
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: _finite(v) for k, v in o.items()}
+    if isinstance(o, list):
+        return [_finite(v) for v in o]
+    return o
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    return str(o)
+
+
+def evaluate(dataset_root, model, *, traversal: str | None = None,
+             protocols: Sequence[str] = ALL_PROTOCOLS, estimators: Sequence[str] = ("magsac",),
+             settings: str | LocalizationSettings | Mapping | None = None, k: int | None = None,
+             frame_stride: int = 1, seed: int = 0, cache_dir=None, sift_map: SiftMapConfig | None = None,
+             show_progress: bool | None = None, on_frame=None) -> Evaluation:
+    """Localise every evaluated query image of the test data under every protocol and estimator.
+
+    ``dataset_root``: a built dataset (:func:`mmn.dataset.ensure_dataset`); ``model``: a loaded
+    MatchNet (:func:`mmn.train.load_checkpoint`). ``traversal`` None evaluates the world's held-out
+    traversal (see :func:`mmn.retrieval.evaluation_submaps`); ``frame_stride`` every n-th query image
+    of each submap (1: all; the choice is recorded in ``info``). Per submap the volumes are embedded
+    once (``cache_dir`` keeps descriptors on disk), each query's patches once; the same top-K serves
+    honest, paper and the recall; ``random`` draws random descriptors per frame; ``sift_map`` builds
+    the SIFT map of the submap (:func:`build_sift_map`). Errors are measured against the query's
+    INS pose in the submap frame (the paper's reference; the submap is built from the same INS).
+
+    Degenerate frames never raise: an image without keypoints or a submap without volumes gives
+    recorded failures (``too_few_correspondences``) for every protocol. ``on_frame(records)`` is
+    called after each frame (for live displays).
+    """
+    import time as _time
+
+    from .dataset import DatasetInfo
+    from .retrieval import embed_test_data, evaluation_submaps, frames_per_submap, recall_curve
+    from .utils import progress
+    from .world import World
+
+    cfg = get_settings(settings, k=k)
+    protocols = tuple(protocols)
+    for p in protocols:
+        if p not in ALL_PROTOCOLS:
+            raise ConfigError(f"unknown protocol {p!r}; choose from {ALL_PROTOCOLS}")
+    estimators = tuple(estimators)
+    for e in estimators:
+        estimator_config(e)
+    info_ds = DatasetInfo(dataset_root)
+    units = evaluation_submaps(dataset_root, traversal)
+    world = World(info_ds.world_path) if "sift_map" in protocols else None
+    t_start = _time.perf_counter()
+    records: list[FrameRecord] = []
+    done_submaps = []
+    timing = {"embed_s": 0.0, "sift_map_s": 0.0, "pnp_s": 0.0}
+    frames_total = 0
+    quiet = True if show_progress is False else None
+    bar = progress(total=sum(len(range(0, n, int(frame_stride)))
+                             for n in frames_per_submap(dataset_root, units)),
+                   desc="localising query images", unit="image", disable=quiet)
+    t_embed = _time.perf_counter()
+    for sd in embed_test_data(model, dataset_root, submaps=units, frame_stride=frame_stride,
+                              cache_dir=cache_dir, seed=seed, show_progress=False):
+        timing["embed_s"] += _time.perf_counter() - t_embed
+        done_submaps.append(sd)
+        frames_total += sd.frames_total
+        smap = None
+        if "sift_map" in protocols:
+            t0 = _time.perf_counter()
+            smap = build_sift_map(world, sd.run, sd.submap, sd.points3d, sd.queries[0].image_size,
+                                  sd.queries[0].points3d_true, config=sift_map)
+            timing["sift_map_s"] += _time.perf_counter() - t0
+        for q, pd in zip(sd.queries, sd.patch_desc):
+            frame_recs = localize_test_query(q, pd, sd.volume_desc, protocols=protocols,
+                                             estimators=estimators, settings=cfg, seed=seed,
+                                             sift_map=smap)
+            timing["pnp_s"] += sum(r.time_s for r in frame_recs)
+            records.extend(frame_recs)
+            bar.update(1)
+            if on_frame is not None:
+                on_frame(frame_recs)
+        t_embed = _time.perf_counter()
+    bar.close()
+    recall = recall_curve(done_submaps)
+    evaluated = sum(len(sd.queries) for sd in done_submaps)
+    info = {"dataset": str(info_ds.root), "world": str(info_ds.world_path),
+            "traversal": traversal or info_ds.meta["world"].get("test_run"),
+            "submaps": [[sd.run, sd.submap] for sd in done_submaps],
+            "frames_total": frames_total, "frames_evaluated": evaluated, "frame_stride": int(frame_stride),
+            "protocols": list(protocols), "estimators": list(estimators), "settings": cfg.to_dict(),
+            "reference_pose": "INS pose of the query in the submap frame (as the paper)",
+            "sift_map": asdict(sift_map or SiftMapConfig()) if "sift_map" in protocols else None,
+            "model": {"descriptor_dim": int(model.config.descriptor_dim), "preset": model.config.preset},
+            "seed": int(seed), "time_s": _time.perf_counter() - t_start, "timing_s": timing}
+    return Evaluation(records=records, recall=recall, info=info)
+
+
+def localize_test_query(query, patch_desc: np.ndarray, volume_desc: np.ndarray, *,
+                        protocols: Sequence[str] = ALL_PROTOCOLS, estimators: Sequence[str] = ("magsac",),
+                        settings: str | LocalizationSettings | None = None, seed: int = 0,
+                        sift_map: SiftMap | None = None) -> list[FrameRecord]:
+    """One :class:`mmn.dataset.TestQuery` through every protocol and estimator -> frame records.
+
+    Retrieval: top-K of the patch descriptors among the submap's volume descriptors (squared L2),
+    the same for every protocol that uses it. ``sift_map`` is needed for the ``sift_map`` protocol.
+    """
+    cfg = get_settings(settings)
+    kp2d = query.keypoints[:, :2] if len(query.keypoints) else np.zeros((0, 2))
+    kp3d = query.points3d
+    P, M = len(kp2d), len(kp3d)
+    gt = np.asarray(query.gt_pairs, np.int64).reshape(-1, 2)
+    meta = {"traversal": query.run, "submap": int(query.submap), "camera": query.camera,
+            "timestamp": int(query.timestamp), "image_id": query.image_id,
+            "num_patches": P, "num_volumes": M, "num_gt_pairs": int(len(gt))}
+    if M and P:
+        idx, dist = top_k(patch_desc, volume_desc, cfg.k)
+    else:
+        idx, dist = np.zeros((P, 0), np.int64), np.zeros((P, 0))
+    mask = None
+    if cfg.mutual_k and idx.shape[1]:
+        mask = mutual_mask(patch_desc, volume_desc, idx, cfg.mutual_k)
+    out = []
+    for protocol in protocols:
+        kw = {}
+        if protocol == "sift_map":
+            if sift_map is None:
+                raise ConfigError("the sift_map protocol needs a SiftMap (build_sift_map)")
+            qd = query_sift_descriptors(query)
+            sidx, sdist = sift_map_topk(qd, sift_map, M, cfg.k)
+            corr = build_correspondences("sift_map", sidx, sdist, kp2d, kp3d, gt,
+                                         ratio=cfg.ratio if sidx.shape[1] >= 2 else None,
+                                         mask=np.isfinite(sdist))
+        elif protocol in ("honest", "random"):
+            corr = build_correspondences(protocol, idx, dist, kp2d, kp3d, gt, k=cfg.k,
+                                         ratio=cfg.ratio if min(cfg.k, M) >= 2 else None,
+                                         mask=mask if protocol == "honest" else None,
+                                         seed=seed, key=query.image_id)
+        else:
+            corr = build_correspondences(protocol, idx, dist, kp2d, kp3d, gt, k=cfg.k)
+        for est in estimators:
+            opts = cfg.estimator_options(est, query.K)
+            if protocol not in HONEST_PROTOCOLS:
+                opts.pop("min_inliers", None)
+            out.append(localize_frame(corr, query.K, est, T_world_camera_true=query.T_submap_camera,
+                                      seed=derive_seed(seed, "pnp", protocol, query.image_id) % (2**31),
+                                      frame=meta, **opts))
+    return out
+
+
 # ============================================================================== synthetic frames
 # Small generators with a known answer, for the tests, the benchmark and notebook 06.
 SYNTHETIC_K = np.array([[400.0, 0.0, 512.0], [0.0, 400.0, 512.0], [0.0, 0.0, 1.0]])  # RobotCar mono
@@ -998,3 +1536,85 @@ def synthetic_query(seed: int = 0, key: Any = 0, num_patches: int = 300, num_vol
               for kk in range(1, k + 1)}
     return SyntheticQuery(K=np.asarray(K, np.float64), T_world_camera=T, kp2d=kp2d, kp3d=kp3d,
                           gt_pairs=gt, topk_idx=idx, topk_dist=dist, recall=recall)
+
+
+# ==================================================================================== command line
+def resolve_dataset(path=None, preset: str | None = None, seed: int = 0):
+    """A :class:`mmn.dataset.DatasetInfo` from a dataset folder, a world folder (its dataset is
+    built if missing) or a preset and seed (the world is generated if missing)."""
+    from pathlib import Path
+
+    from . import dataset as D
+    from . import world as W
+
+    if path is not None:
+        p = Path(path)
+        if (p / "dataset.json").exists():
+            return D.DatasetInfo(p)
+        if (p / "world.json").exists():
+            return D.ensure_dataset(W.World(p))
+        from .errors import MissingFileError
+
+        raise MissingFileError("neither a dataset (dataset.json) nor a world (world.json) folder", p)
+    if preset is None:
+        raise ConfigError("give a dataset or world folder, or --preset (and --seed)")
+    return D.ensure_dataset(W.ensure_world(preset, seed=seed))
+
+
+def build_parser(prog: str | None = None):
+    import argparse
+
+    ap = argparse.ArgumentParser(
+        prog=prog, description="Top-K recall and camera localisation on the held-out test data "
+        "(honest and paper protocols, oracle / random / SIFT-map baselines).")
+    ap.add_argument("path", nargs="?", default=None, help="a dataset folder or a world folder")
+    ap.add_argument("--preset", default=None, help="world preset instead of a folder (tiny, small, full)")
+    ap.add_argument("--seed", type=int, default=0, help="world seed (with --preset)")
+    ap.add_argument("--checkpoint", default=None, help="MatchNet checkpoint (default: the shipped one)")
+    ap.add_argument("--k", type=int, default=None, help="top-K candidates per patch (default 5)")
+    ap.add_argument("--estimator", default="magsac", help="comma-separated: magsac, epnp (default magsac)")
+    ap.add_argument("--protocols", default=",".join(ALL_PROTOCOLS),
+                    help=f"comma-separated subset of {','.join(ALL_PROTOCOLS)} (default all)")
+    ap.add_argument("--settings", default=None, help=f"named localisation settings: {', '.join(SETTINGS)}")
+    ap.add_argument("--traversal", default=None,
+                    help="test traversal: default the held-out one; 'all', 'mapping' or a run name")
+    ap.add_argument("--frame-stride", type=int, default=1, help="evaluate every n-th query image (default 1)")
+    ap.add_argument("--out", default=None, help="output folder (default runs/evaluate-<dataset name>)")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return ap
+
+
+def main(argv=None, prog: str | None = None) -> int:
+    """``python -m mmn evaluate``: writes results.json (+ records, table, figures) into --out."""
+    import os
+    from pathlib import Path
+
+    import torch
+
+    from .demo import resolve_checkpoint, write_outputs
+    from .train import load_checkpoint
+
+    args = build_parser(prog).parse_args(argv)
+    if args.no_progress:
+        os.environ["MMN_PROGRESS"] = "0"
+    protocols = tuple(p.strip() for p in args.protocols.split(",") if p.strip())
+    estimators = tuple(e.strip() for e in args.estimator.split(",") if e.strip())
+    info = resolve_dataset(args.path, args.preset, args.seed)
+    model, _ = load_checkpoint(resolve_checkpoint(args.checkpoint))
+    if torch.get_num_threads() > 2:
+        torch.set_num_threads(2)
+    out = Path(args.out) if args.out else Path("runs") / f"evaluate-{info.world_path.name}"
+    ev = evaluate(info.root, model, traversal=args.traversal, protocols=protocols, estimators=estimators,
+                  settings=args.settings, k=args.k, frame_stride=args.frame_stride,
+                  cache_dir=out / "descriptors", show_progress=False if args.no_progress else None)
+    write_outputs(ev, out)
+    for e in ev.estimators:
+        print(f"\n{e}, top-{ev.info['settings']['k']}, {ev.info['frames_evaluated']} of "
+              f"{ev.info['frames_total']} frames:\n")
+        print(ev.table(e, markdown=False))
+    print(f"\nwrote {out / 'results.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -496,6 +496,40 @@ def shape_trace(model: MatchNet, batch_size: int = 2) -> dict[str, list[tuple[st
     return {"image_branch": image_trace, "point_branch": point_trace}
 
 
+def architecture_table(model: MatchNet) -> list[dict]:
+    """One row per traced layer of both branches, for a table in notebook 04.
+
+    Each row: ``branch`` ("image" or "point"), ``layer``, ``shape`` (per sample, without the batch
+    axis), ``values`` (numbers per sample, i.e. the product of the shape). From :func:`shape_trace`:
+    a real forward pass through the model, so the table cannot drift from the code.
+    """
+    rows = []
+    for branch, trace in shape_trace(model, batch_size=1).items():
+        for layer, shape in trace:
+            per_sample = tuple(int(s) for s in shape[1:])
+            rows.append({"branch": branch.removesuffix("_branch"), "layer": layer, "shape": per_sample,
+                         "values": int(np.prod(per_sample)) if per_sample else 1})
+    return rows
+
+
+def format_architecture_table(model: MatchNet) -> str:
+    """:func:`parameter_counts` and :func:`architecture_table` as aligned plain text."""
+    lines = [f"{'part':<34} {'parameters':>12}"]
+    for branch, parts in parameter_counts(model).items():
+        if branch == "total":
+            continue
+        for part, n in parts.items():
+            name = f"{branch} / {part}" if part != "total" else f"{branch} (total)"
+            lines.append(f"{name:<34} {n:>12,}")
+    lines.append(f"{'MatchNet (total)':<34} {parameter_counts(model)['total']['total']:>12,}")
+    lines.append("")
+    lines.append(f"{'branch':<6} {'layer':<34} {'output shape (per sample)':<26} {'values':>9}")
+    for r in architecture_table(model):
+        shape = " x ".join(str(s) for s in r["shape"])
+        lines.append(f"{r['branch']:<6} {r['layer']:<34} {shape:<26} {r['values']:>9,}")
+    return "\n".join(lines)
+
+
 def describe(model: MatchNet) -> str:
     """A printable summary: configuration, parameter counts and the shape trace."""
     cfg = model.config

@@ -31,6 +31,12 @@ parameters as an uninterrupted run, because everything random in a step is seede
 ``--data synthetic:N`` trains on a small built-in, learnable synthetic triplet set (:class:`SyntheticTriplets`:
 3D primitives -- walls with an edge, corners, poles, blobs, ledges -- and a ray-cast rendering of the
 same primitive as the patch), for smoke tests and benchmarks without a generated world.
+
+What notebook 04 shows comes from here too: :func:`draw_loss_curve`, :func:`validation_triplets` +
+:func:`sample_distances` + :func:`triplet_accuracy` + :func:`plot_distance_histograms` (d_pos / d_neg
+on held-out triplets), :func:`nearest_neighbours` + :func:`plot_nearest_neighbours` (retrieved
+volumes marked against the ground-truth pairs), :func:`evaluate_retrieval` (recall@1/@5, chance
+beside) and :func:`checkpoint_report` (a checkpoint's command and recorded metrics).
 """
 
 from __future__ import annotations
@@ -611,6 +617,18 @@ def load_model_state(model: MatchNet, ckpt: dict | str | os.PathLike) -> MatchNe
     return model
 
 
+#: The checkpoint shipped with the kit (trained by ``python -m mmn train`` on the small world; the
+#: command, seed and metrics are recorded inside it and in ``data/checkpoints/README.md``).
+SHIPPED_CHECKPOINT = Path(__file__).resolve().parent.parent / "data" / "checkpoints" / "matchnet_small.pt"
+
+
+def default_checkpoint() -> Path | None:
+    """The shipped checkpoint's path (``$MMN_CHECKPOINT`` overrides it), or None when absent."""
+    env = os.environ.get("MMN_CHECKPOINT")
+    path = Path(env) if env else SHIPPED_CHECKPOINT
+    return path if path.is_file() else None
+
+
 def load_checkpoint(path: str | os.PathLike, map_location=None) -> tuple[MatchNet, dict]:
     """Rebuild the model from a checkpoint's stored config and load its weights: ``(model, ckpt)``."""
     ckpt = read_checkpoint(path, map_location=map_location)
@@ -684,15 +702,18 @@ def sample_distances(model: MatchNet, dataset, n: int = 256, seed: int = 0, batc
     return np.concatenate(d_pos), np.concatenate(d_neg)
 
 
-# ------------------------------------------------------------------------------------------ figure
-def plot_loss_curve(steps: dict[str, list], epochs: list[dict], path: str | os.PathLike) -> Path:
-    """Training loss per step (and its running mean) and validation recall per epoch, as a PNG."""
-    import matplotlib
+# ------------------------------------------------------------------------------------------ figures
+def draw_loss_curve(steps: dict[str, list], epochs: list[dict], fig=None):
+    """Training loss per step (and its running mean) and validation recall per epoch, chance beside.
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    Draws into ``fig`` (a new pyplot figure when None) and returns it; :func:`plot_loss_curve` writes
+    the same figure to a PNG without touching pyplot's state (safe inside a notebook).
+    """
+    if fig is None:
+        import matplotlib.pyplot as plt
 
-    fig, (ax_loss, ax_rec) = plt.subplots(1, 2, figsize=(11, 4))
+        fig = plt.figure(figsize=(11, 4))
+    ax_loss, ax_rec = fig.subplots(1, 2)
     if steps["step"]:
         x, y = np.asarray(steps["step"]), np.asarray(steps["loss"])
         ax_loss.plot(x, y, lw=0.6, alpha=0.4, label="loss per step")
@@ -716,11 +737,174 @@ def plot_loss_curve(steps: dict[str, list], epochs: list[dict], path: str | os.P
         ax_rec.text(0.5, 0.5, "no validation yet", ha="center", va="center", transform=ax_rec.transAxes)
     ax_rec.set(xlabel="epoch", ylabel="recall", title="validation: patch -> volumes of its submap")
     fig.tight_layout()
+    return fig
+
+
+def plot_loss_curve(steps: dict[str, list], epochs: list[dict], path: str | os.PathLike) -> Path:
+    """:func:`draw_loss_curve` as a PNG (a pyplot-free Figure: no backend switch, no open figures)."""
+    from matplotlib.figure import Figure
+
+    fig = draw_loss_curve(steps, epochs, fig=Figure(figsize=(11, 4)))
     path = Path(path)
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110)
-    plt.close(fig)
+        fig.savefig(tmp, dpi=110, format="png")
     return path
+
+
+def validation_triplets(root: str | os.PathLike, num_points: int, split: str = "val", seed: int = 0):
+    """Held-out triplets of a dataset split for distance histograms (:func:`sample_distances`).
+
+    Negatives are any other volume of the split but never one within 2 m of the positive's keypoint
+    (``exclude_false_negatives``): a histogram of d_neg should not contain the same place seen again.
+    """
+    from .dataset import TripletDataset
+
+    return TripletDataset(root, split=split, num_points=num_points, seed=seed, negatives="any",
+                          exclude_false_negatives=True)
+
+
+def triplet_accuracy(d_pos, d_neg) -> float:
+    """Share of triplets whose positive is closer to the anchor than the negative (0.5 = chance)."""
+    d_pos, d_neg = np.asarray(d_pos, np.float64), np.asarray(d_neg, np.float64)
+    if d_pos.shape != d_neg.shape or d_pos.size == 0:
+        raise ConfigError(f"d_pos {d_pos.shape} and d_neg {d_neg.shape} must be non-empty and of one shape")
+    return float(np.mean(d_pos < d_neg))
+
+
+def plot_distance_histograms(distances: dict[str, tuple], alpha: float = 5.0, fig=None):
+    """One panel per entry ``{title: (d_pos, d_neg)}``: histograms of both distances, the triplet
+    accuracy and the mean loss in the title. Each panel's bins span its own data (distances between
+    unit vectors lie in [0, 2], but a network often uses a narrow band of it)."""
+    if fig is None:
+        import matplotlib.pyplot as plt
+
+        fig = plt.figure(figsize=(5.2 * max(1, len(distances)), 3.6))
+    axes = np.atleast_1d(fig.subplots(1, max(1, len(distances))))
+    for ax, (title, (d_pos, d_neg)) in zip(axes, distances.items()):
+        d_pos, d_neg = np.asarray(d_pos), np.asarray(d_neg)
+        both = np.concatenate([d_pos, d_neg])
+        pad = max(1e-3, 0.05 * float(np.ptp(both)))
+        bins = np.linspace(max(0.0, both.min() - pad), min(2.0, both.max() + pad), 41)
+        ax.hist(d_pos, bins=bins, alpha=0.6, color="tab:green", label=f"d_pos (mean {d_pos.mean():.2f})")
+        ax.hist(d_neg, bins=bins, alpha=0.6, color="tab:red", label=f"d_neg (mean {d_neg.mean():.2f})")
+        loss = float(np.mean(np.logaddexp(0.0, alpha * (d_pos - d_neg))))
+        ax.set(title=f"{title}\nd_pos < d_neg for {triplet_accuracy(d_pos, d_neg):.0%}, loss {loss:.3f}",
+               xlabel="descriptor distance")
+        ax.legend(fontsize=8)
+    axes[0].set_ylabel("triplets")
+    fig.tight_layout()
+    return fig
+
+
+def nearest_neighbours(model: MatchNet, val_set, n: int = 4, k: int = 3, seed: int = 0) -> list[dict]:
+    """``n`` random patches of a retrieval set and their ``k`` nearest volumes of the same submap.
+
+    Each example: ``patch`` (3, H, W) uint8, ``group``, ``patch_index`` (global), ``retrieved`` (k,)
+    global volume indices nearest first, ``distances`` (k,), ``correct`` (k,) bool (the retrieved
+    volume is the patch's ground-truth pair), ``true_volume`` (global index), ``true_rank`` (0-based
+    rank of the true volume among all volumes of the submap) and ``volumes`` (k + 1, N, 3): the
+    retrieved volumes then the true one (for :func:`plot_nearest_neighbours`).
+    """
+    from .retrieval import rank_of_true, top_k
+
+    groups = [g for g in val_set.groups if len(g["patches"]) and len(g["volumes"])]
+    if not groups:
+        raise ConfigError("the retrieval set has no patches to query")
+    g = rng(seed, "nearest-neighbours")
+    flat = [(gi, j) for gi, grp in enumerate(groups) for j in range(len(grp["patches"]))]
+    picks = sorted(g.choice(len(flat), min(n, len(flat)), replace=False).tolist())
+    examples = []
+    cache: dict[int, tuple] = {}
+    for p in picks:
+        gi, j = flat[p]
+        grp = groups[gi]
+        if gi not in cache:
+            vols = val_set.volumes(grp["volumes"])
+            cache[gi] = (vols, model.embed_volumes(vols))
+        vols, db = cache[gi]
+        patch = val_set.patches(grp["patches"][j:j + 1])
+        q = model.embed_patches(patch)
+        idx, sq = top_k(q, db, k)
+        true_local = int(grp["true"][j])
+        examples.append({"patch": patch[0], "group": gi, "patch_index": int(grp["patches"][j]),
+                         "run": grp.get("run"), "submap": grp.get("submap"),
+                         "retrieved": np.asarray(grp["volumes"])[idx[0]], "distances": np.sqrt(sq[0]),
+                         "correct": idx[0] == true_local, "true_volume": int(grp["volumes"][true_local]),
+                         "true_rank": int(rank_of_true(q, db, np.array([true_local]))[0]),
+                         "num_volumes": len(grp["volumes"]),
+                         "volumes": np.concatenate([vols[idx[0]], vols[true_local:true_local + 1]])})
+    return examples
+
+
+def plot_nearest_neighbours(examples: list[dict], fig=None):
+    """Rows: a patch, its retrieved volumes as point clouds (green title = its true pair, red = not),
+    and the true volume with its rank among the submap's volumes."""
+    if fig is None:
+        import matplotlib.pyplot as plt
+
+        k = max((len(e["retrieved"]) for e in examples), default=3)
+        fig = plt.figure(figsize=(2.4 * (k + 2), 2.5 * max(1, len(examples))))
+    k = max((len(e["retrieved"]) for e in examples), default=3)
+    cols = k + 2
+    for i, ex in enumerate(examples):
+        ax = fig.add_subplot(len(examples), cols, i * cols + 1)
+        ax.imshow(np.asarray(ex["patch"]).transpose(1, 2, 0))
+        ax.set_title(f"patch {ex['patch_index']}\n{ex['num_volumes']} volumes in its submap", fontsize=8)
+        ax.set_axis_off()
+        for c in range(len(ex["retrieved"]) + 1):
+            ax = fig.add_subplot(len(examples), cols, i * cols + 2 + c, projection="3d")
+            v = ex["volumes"][c]
+            v = v[(v != 0).any(1)]
+            ax.scatter(v[:, 0], v[:, 1], v[:, 2], s=1, c=v[:, 2], cmap="viridis", vmin=-1, vmax=1)
+            if c < len(ex["retrieved"]):
+                ok = bool(ex["correct"][c])
+                ax.set_title(f"top-{c + 1}: {'correct' if ok else 'wrong'}\nd = {ex['distances'][c]:.2f}",
+                             fontsize=8, color="tab:green" if ok else "tab:red")
+            else:
+                ax.set_title(f"true volume\nrank {ex['true_rank'] + 1} of {ex['num_volumes']}", fontsize=8)
+            ax.set(xlim=(-1, 1), ylim=(-1, 1), zlim=(-1, 1), xticks=[], yticks=[], zticks=[])
+            ax.set_box_aspect((1, 1, 1))
+            ax.view_init(elev=20, azim=-60)
+    fig.tight_layout()
+    return fig
+
+
+def checkpoint_report(path: str | os.PathLike | None) -> str:
+    """What a checkpoint records: how it was trained and every recall it carries, chance beside.
+
+    ``path`` None or missing gives a one-line note instead of an error (notebooks show the shipped
+    checkpoint when it exists: :func:`default_checkpoint`).
+    """
+    if path is None:
+        return "no shipped checkpoint yet (mmn.train.default_checkpoint() is None): nothing to show"
+    path = Path(path)
+    if not path.is_file():
+        return f"no checkpoint at {path}: nothing to show"
+    ckpt = read_checkpoint(path, map_location="cpu")
+    mc = ckpt["model_config"]
+    lines = [f"checkpoint {path.name}: preset {mc.get('preset')}, D={mc.get('descriptor_dim')}, "
+             f"epoch {ckpt.get('epoch')}, step {ckpt.get('step')}, seed {ckpt.get('seed')}",
+             f"command: {ckpt.get('command', '?')}"]
+
+    def walk(prefix: str, m) -> None:
+        if not isinstance(m, dict):
+            return
+        if "recall@1" in m:
+            line = f"{prefix or 'metrics'}: recall@1 {m['recall@1']:.3f}"
+            if "chance@1" in m:
+                line += f" (chance {m['chance@1']:.3f})"
+            if "recall@5" in m:
+                line += f", recall@5 {m['recall@5']:.3f}"
+                if "chance@5" in m:
+                    line += f" (chance {m['chance@5']:.3f})"
+            if "queries" in m:
+                line += f", {m['queries']} queries"
+            lines.append(line)
+        for key, value in m.items():
+            walk(f"{prefix}/{key}" if prefix else str(key), value)
+
+    walk("", ckpt.get("metrics") or {})
+    return "\n".join(lines)
 
 
 # ---------------------------------------------------------------------------------------- training

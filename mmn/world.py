@@ -41,6 +41,7 @@ Python access: :class:`World`, :class:`GroundTruth`, :func:`generate_world`, :fu
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import datetime as _dt
 import json
@@ -48,13 +49,14 @@ import math
 import os
 import shutil
 import time
+import warnings
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 
-from .errors import ConfigError, DataFormatError, MissingFileError
+from .errors import ConfigError, DataFormatError, MissingFileError, MMNWarning
 from .geometry import invert_se3, make_se3, rotation_from_rpy, xyzrpy_from_se3
 from .robotcar import (CameraModel, G_CAMERA_IMAGE, RobotCarRun, Rig, SDK_EXTRINSICS, read_ins,
                        write_camera_model, write_extrinsics, write_ins, write_raw_image,
@@ -95,7 +97,9 @@ class InsErrorConfig:
     enabled: bool = True
     position_drift_m: float = 0.15        # std of the horizontal drift (per axis)
     vertical_drift_m: float = 0.10
-    position_drift_tau_s: float = 60.0    # correlation time of the position drift
+    position_drift_tau_s: float = 240.0   # correlation time of the position drift (a GPS-aided INS
+                                          # drifts over minutes: a few cm between the lidar pass and
+                                          # the camera views of a point, ~1 px at 10 m in `small`)
     heading_drift_deg: float = 0.08
     attitude_drift_deg: float = 0.03      # roll and pitch
     attitude_drift_tau_s: float = 90.0
@@ -129,7 +133,8 @@ class CameraConfig:
     distortion_k1: float = -0.030         # radial distortion in normalised coordinates
     distortion_k2: float = 0.0020
     samples_per_pixel: int = 1            # 1, 2 or 4 (rotated-grid supersampling)
-    blur_sigma_px: float = 0.55           # optical blur (lens + anti-aliasing filter)
+    blur_sigma_px: float = 0.45           # optical blur (lens + anti-aliasing filter); the
+                                          # bilinear resampling to the raw grid adds ~0.3 px
     ambient_occlusion: bool = True        # one short occlusion ray per hit pixel
     reflections: bool = True              # ray-traced reflections on glossy surfaces
     full_well_e: float = 9000.0
@@ -251,15 +256,18 @@ def _conditions_for(base: tuple, runs: int) -> tuple:
 
 
 # The presets. Resolution, camera rate and traversal count of tiny and small were chosen by measuring
-# generation on the 2-core target machine (benchmarks/bench_world.py; the machine was shared with
-# other jobs, load 2-6, so wall times there were longer than on an idle machine):
-#   tiny  3 x 300 m, 256^2 at 2.5 Hz, 593 images: 75 CPU s in the workers + 4 s in the main
-#         process -> about 40 s on 2 idle cores (63-87 s measured while loaded).
-#   small 4 x 1 km, 320^2 at 3 Hz, 3273 images: 615 + 19 CPU s -> about 5.5 min on 2 idle cores
-#         (13.5 min measured under load 4-7).
-#   full  8 x 5 km, 1024^2 at 8 Hz: ~2.1 s per image per core, about a day on 2 cores (use --runs,
+# generation and mining on the 2-core target machine (benchmarks/bench_world.py, bench_mining.py; the
+# machine was shared with other jobs, so wall times there were longer than on an idle machine):
+#   tiny  3 x 300 m, 256^2 at 2.5 Hz, 593 images: 58 CPU s in the workers + 4 s in the main
+#         process -> about 35 s on 2 idle cores; mining 30 s; 561 training pairs (>= 500).
+#   small 5 x 1 km, 320^2 at 4 Hz, 5486 images: ~0.15 CPU s per image -> about 7-8 min on 2 idle
+#         cores (17 min measured at load 8-14); mining 2.5 min; 6,804 training pairs (11,196 in all
+#         splits; below the 10,000 the mining issue asks for). 4 x 1 km at 3 Hz gave 3,826: pairs
+#         grow with the frame rate (views per track) and the traversals, and so does the time
+#         (--camera-rate and --runs).
+#   full  8 x 5 km, 1024^2 at 8 Hz: ~1.5 s per image per core, about a day on 2 cores (use --runs,
 #         --camera-rate, --camera-size to trade scale for time).
-# A side-camera frame every ~2.5-3 m still shows a facade point in 5-10 frames (tiny: median 10).
+# A side-camera frame every ~2-3 m still shows a facade point in 5-10 frames (tiny: median 10).
 PRESETS = {
     "fixture": WorldConfig(
         preset="fixture", city="tiny", conditions=("winter_sunny",),   # bare trees: a small file
@@ -272,8 +280,8 @@ PRESETS = {
         camera=CameraConfig(size=256, rate_hz=2.5, samples_per_pixel=1)),
     "small": WorldConfig(
         preset="small", city="small",
-        conditions=("sunny_morning", "overcast", "dusk", "winter_cloudy"),
-        camera=CameraConfig(size=320, rate_hz=3.0, samples_per_pixel=1)),
+        conditions=("sunny_morning", "overcast", "dusk", "sunny_afternoon", "winter_cloudy"),
+        camera=CameraConfig(size=320, rate_hz=4.0, samples_per_pixel=1)),
     "full": WorldConfig(
         preset="full", city="full",
         conditions=("sunny_morning", "overcast", "sunny_afternoon", "dusk", "partly_cloudy",
@@ -600,7 +608,16 @@ _SAMPLE_OFFSETS = {1: [(0.0, 0.0)], 2: [(-0.25, -0.25), (0.25, 0.25)],
 
 
 class _CameraOptics:
-    """Precomputed per-camera ray tables (camera frame) for the raw and the undistorted grids."""
+    """Precomputed per-camera tables: the render canvas, its rays, and the resampling to the raw grid.
+
+    The renderer casts its rays through the pixel centres of the *undistorted* image, on a canvas
+    that extends the undistorted grid just far enough to cover the whole raw image (the pixels whose
+    bilinear footprint a raw pixel centre touches; ~14 % more than the undistorted grid at the
+    presets' distortion). The raw (distorted) image is resampled from the canvas at the exact
+    undistorted position of every raw pixel centre (the inverse of the LUT), and the ground-truth
+    class and depth maps are the same cast at the undistorted pixel centres: exact, with no second
+    cast.
+    """
 
     def __init__(self, name: str, cfg: CameraConfig):
         self.name, self.cfg = name, cfg
@@ -608,14 +625,33 @@ class _CameraOptics:
         n = cfg.size
         m = self.model
         c, r = np.meshgrid(np.arange(n, dtype=np.float64), np.arange(n, dtype=np.float64))
-        tables = []
-        for ox, oy in _SAMPLE_OFFSETS[cfg.samples_per_pixel]:
-            xd, yd = (c.ravel() + ox - m.cx) / m.fx, (r.ravel() + oy - m.cy) / m.fy
-            xu, yu = _undistort_normalised(xd, yd, cfg)
-            tables.append(_unit(np.stack([np.ones_like(xu), xu, yu], axis=1)))  # camera frame
-        self.raw_rays = [t.astype(np.float32) for t in tables]
-        xu, yu = (c.ravel() - m.cx) / m.fx, (r.ravel() - m.cy) / m.fy
-        self.gt_rays = _unit(np.stack([np.ones_like(xu), xu, yu], axis=1)).astype(np.float32)
+        # where each raw pixel centre lies in the undistorted grid
+        xu, yu = _undistort_normalised((c.ravel() - m.cx) / m.fx, (r.ravel() - m.cy) / m.fy, cfg)
+        U, V = xu * m.fx + m.cx, yu * m.fy + m.cy
+        iu, iv = np.floor(U).astype(np.int64), np.floor(V).astype(np.int64)
+        u0, v0 = min(0, int(iu.min())), min(0, int(iv.min()))
+        u1, v1 = max(n - 1, int(iu.max()) + 1), max(n - 1, int(iv.max()) + 1)
+        H, W = v1 - v0 + 1, u1 - u0 + 1
+        need = np.zeros((H, W), bool)
+        need[-v0:-v0 + n, -u0:-u0 + n] = True              # the undistorted grid (ground truth)
+        for du in (0, 1):
+            for dv in (0, 1):
+                need[iv + dv - v0, iu + du - u0] = True     # the bilinear footprints of raw pixels
+        self.canvas_shape = (H, W)
+        self.canvas_index = np.flatnonzero(need)
+        cu = (self.canvas_index % W + u0).astype(np.float64)
+        cv = (self.canvas_index // W + v0).astype(np.float64)
+        self.canvas_rays = [
+            _unit(np.stack([np.ones_like(cu), (cu + ox - m.cx) / m.fx, (cv + oy - m.cy) / m.fy],
+                           axis=1)).astype(np.float32)        # camera frame
+            for ox, oy in _SAMPLE_OFFSETS[cfg.samples_per_pixel]]
+        # the undistorted pixels, in raster order, as positions in canvas_index
+        gt_flat = ((r.ravel().astype(np.int64) - v0) * W + c.ravel().astype(np.int64) - u0)
+        self.gt_index = np.searchsorted(self.canvas_index, gt_flat)
+        xg, yg = (c.ravel() - m.cx) / m.fx, (r.ravel() - m.cy) / m.fy
+        self.gt_rays = _unit(np.stack([np.ones_like(xg), xg, yg], axis=1)).astype(np.float32)
+        self.map_u = (U - u0).reshape(n, n).astype(np.float32)
+        self.map_v = (V - v0).reshape(n, n).astype(np.float32)
         rr = (np.hypot((c - m.cx) / m.fx, (r - m.cy) / m.fy)).astype(np.float32)
         self.vignette = (1.0 / (1.0 + 0.12 * rr ** 2) ** 2).astype(np.float32)
 
@@ -629,12 +665,6 @@ def _unit(v: np.ndarray) -> np.ndarray:
 def _dot(a: np.ndarray, v: np.ndarray) -> np.ndarray:
     """(N, 3) . (3,) -> (N,)."""
     return a[:, 0] * v[0] + a[:, 1] * v[1] + a[:, 2] * v[2]
-
-
-def _rotate(a: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """Rows of ``a`` (N, 3) rotated by ``R`` -> (N, 3) float64 (einsum's own loop, no BLAS)."""
-    return np.einsum("ij,kj->ik", a.astype(np.float32, copy=False),
-                     np.asarray(R, dtype=np.float32)).astype(np.float64)
 
 
 # ================================================================================ lighting
@@ -758,23 +788,40 @@ def sky_radiance(dirs: np.ndarray, light: Lighting) -> np.ndarray:
 
 # ================================================================================= raycasting
 _RAYS_CAST = [0]      # rays cast and occlusion-tested by this process (for the benchmarks)
+#: CPU seconds per rendering stage spent in this process (``benchmarks/bench_world.py --frames``).
+STAGE_CPU_S: dict = {}
 
 
-def _cast(rc, origins: np.ndarray, dirs: np.ndarray, nthreads: int):
-    """Cast rays -> (t_hit (N,) float64 with inf for a miss, primitive id (N,) int64, normal (N, 3))."""
+@contextlib.contextmanager
+def _stage(name: str):
+    t0 = time.process_time()
+    try:
+        yield
+    finally:
+        STAGE_CPU_S[name] = STAGE_CPU_S.get(name, 0.0) + time.process_time() - t0
+
+
+def _cast(rc, origins: np.ndarray, dirs: np.ndarray, nthreads: int, exact: bool = True):
+    """Cast rays -> (t_hit (N,) with inf for a miss, primitive id (N,), normal (N, 3)).
+
+    ``exact=True``: float64 / int64 arrays (the lidar and the tests); ``False``: open3d's own float32
+    / uint32 arrays, which the renderer uses as they are.
+    """
     o3d = import_open3d()
     _RAYS_CAST[0] += len(dirs)
     rays = np.empty((len(dirs), 6), dtype=np.float32)
     rays[:, :3] = origins
     rays[:, 3:] = dirs
     res = rc.cast_rays(o3d.core.Tensor(rays), nthreads=nthreads)
-    t = res["t_hit"].numpy().astype(np.float64)
-    prim = res["primitive_ids"].numpy().astype(np.int64)
-    normals = res["primitive_normals"].numpy().astype(np.float64)
-    return t, prim, normals
+    t, prim = res["t_hit"].numpy(), res["primitive_ids"].numpy()
+    normals = res["primitive_normals"].numpy()
+    if not exact:
+        return t.copy(), prim.copy(), normals.copy()
+    return t.astype(np.float64), prim.astype(np.int64), normals.astype(np.float64)
 
 
 def _occluded(rc, origins: np.ndarray, dirs: np.ndarray, tfar: float, nthreads: int) -> np.ndarray:
+    """Whether each ray meets a surface at ``0 <= t <= tfar`` (t in units of its direction's length)."""
     o3d = import_open3d()
     _RAYS_CAST[0] += len(dirs)
     rays = np.empty((len(dirs), 6), dtype=np.float32)
@@ -829,6 +876,14 @@ def simulate_scans(scene, rc, T_local_laser: np.ndarray, cfg: LidarConfig, seeds
 
 
 # ==================================================================================== render
+# The renderer works in float32: open3d casts float32 rays, and scene coordinates stay within a few km
+# of the local origin (< 0.3 mm).
+_F32 = np.float32
+_OCCLUSION_M = 2.5           # length of the ambient-occlusion ray
+_OCCLUSION_DARKENING = 0.6   # ambient light lost where it is blocked
+_RAY_OFFSET_M = 0.01         # secondary rays start this far off the surface (no self-hits)
+
+
 def render_image(scene, rc, optics: _CameraOptics, T_local_camera: np.ndarray, light: Lighting,
                  seed: int, nthreads: int = 0):
     """Render one raw Bayer image (H, W) uint8 and its ground truth in the undistorted grid.
@@ -837,107 +892,145 @@ def render_image(scene, rc, optics: _CameraOptics, T_local_camera: np.ndarray, l
     """
     import cv2
 
-    cfg = optics.cfg
-    n = cfg.size
-    R, o = T_local_camera[:3, :3], T_local_camera[:3, 3]
-    radiance = np.zeros((n * n, 3))
-    for table in optics.raw_rays:
-        d = _rotate(table, R)
-        radiance += _shade(scene, rc, o, d, light, cfg, nthreads, 1.0 / optics.model.fx)
-    radiance /= len(optics.raw_rays)
-    img = radiance.reshape(n, n, 3).astype(np.float32) * optics.vignette[:, :, None]
-    if cfg.blur_sigma_px > 0:
-        img = cv2.GaussianBlur(img, (0, 0), cfg.blur_sigma_px)
-    raw, exposure = _sensor(img, light, cfg, seed)
+    with _stage("total"):
+        cfg = optics.cfg
+        n = cfg.size
+        R, o = T_local_camera[:3, :3], T_local_camera[:3, 3]
+        H, W = optics.canvas_shape
+        canvas = np.zeros((H * W, 3), _F32)
+        primary = None
+        for table in optics.canvas_rays:
+            radiance, t, prim = _shade(scene, rc, o, _rotate32(table, R), light, cfg, nthreads,
+                                       1.0 / optics.model.fx)
+            canvas[optics.canvas_index] += radiance
+            primary = (t, prim) if primary is None else primary
+        if len(optics.canvas_rays) > 1:
+            canvas *= _F32(1.0 / len(optics.canvas_rays))
+        with _stage("sensor model"):
+            img = cv2.remap(canvas.reshape(H, W, 3), optics.map_u, optics.map_v, cv2.INTER_LINEAR)
+            img *= optics.vignette[:, :, None]
+            if cfg.blur_sigma_px > 0:
+                img = cv2.GaussianBlur(img, (0, 0), cfg.blur_sigma_px)
+            raw, exposure = _sensor(img, light, cfg, seed)
 
-    # Ground truth at the undistorted pixel centres.
-    dg = _rotate(optics.gt_rays, R)
-    t, prim, _ = _cast(rc, np.broadcast_to(o, dg.shape), dg, nthreads)
-    hit = np.isfinite(t)
-    cls_map = np.zeros(n * n, dtype=np.uint8)
-    cls_map[hit] = np.asarray(scene.tri_class, dtype=np.uint8)[prim[hit]]
-    depth = np.where(hit, t * optics.gt_rays[:, 0].astype(np.float64), 0.0)
-    depth_mm = np.round(depth * 1000.0)
-    depth_mm = np.where((depth_mm > 0) & (depth_mm <= 65535), depth_mm, 0).astype(np.uint16)
+        # Ground truth at the undistorted pixel centres: the canvas's own cast (supersampled images
+        # have no sample there and cast them separately).
+        with _stage("ground truth"):
+            if cfg.samples_per_pixel == 1:
+                t, prim = primary[0][optics.gt_index], primary[1][optics.gt_index]
+            else:
+                t, prim, _ = _cast(rc, o, _rotate32(optics.gt_rays, R), nthreads, exact=False)
+            hit = np.isfinite(t)
+            cls_map = np.zeros(n * n, dtype=np.uint8)
+            cls_map[hit] = scene.tri_class[prim[hit]]
+            depth = np.where(hit, t.astype(np.float64) * optics.gt_rays[:, 0], 0.0)
+            depth_mm = np.round(depth * 1000.0)
+            depth_mm = np.where((depth_mm > 0) & (depth_mm <= 65535), depth_mm, 0).astype(np.uint16)
     stats = {"exposure": exposure}
     return raw, cls_map.reshape(n, n), depth_mm.reshape(n, n), stats
 
 
+def _rotate32(a: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Rows of ``a`` (N, 3) float32 rotated by ``R`` -> (N, 3) float32 (no BLAS threads)."""
+    return np.einsum("ij,kj->ik", a, np.asarray(R, dtype=_F32))
+
+
+def _dot32(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise dot products of (N, 3) arrays, or of (N, 3) with (3,)."""
+    if b.ndim == 1:
+        b = b.astype(_F32)
+        return a[:, 0] * b[0] + a[:, 1] * b[1] + a[:, 2] * b[2]
+    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
+
+
 def _shade(scene, rc, origin, d, light: Lighting, cfg: CameraConfig, nthreads: int,
-           pixel_angle: float) -> np.ndarray:
-    """Radiance (N, 3) along rays ``d`` from ``origin`` (``pixel_angle``: radians per pixel)."""
-    t, prim, nrm = _cast(rc, np.broadcast_to(origin, d.shape), d, nthreads)
+           pixel_angle: float):
+    """Radiance (N, 3) float32 along unit rays ``d`` (N, 3) float32 from ``origin``
+    (``pixel_angle``: radians per pixel), with the primary cast's ``t_hit`` and primitive ids."""
+    with _stage("primary cast"):
+        t, prim, nrm = _cast(rc, origin, d, nthreads, exact=False)
     hit = np.isfinite(t)
-    out = np.empty((len(d), 3))
-    if (~hit).any():
-        out[~hit] = sky_radiance(d[~hit], light)
-    idx = np.nonzero(hit)[0]
+    out = np.empty((len(d), 3), _F32)
+    idx = np.flatnonzero(hit)
+    if idx.size < len(d):
+        miss = np.flatnonzero(~hit)
+        with _stage("sky"):
+            out[miss] = sky_radiance(d[miss], light)
     if idx.size == 0:
-        return out
-    dh = d[idx]
-    n = nrm[idx]
-    facing = np.einsum("ij,ij->i", n, dh)
-    n = np.where((facing > 0)[:, None], -n, n)            # normals face the viewer
-    p = origin + dh * t[idx, None]
-    tri = prim[idx]
-    cos_v = np.clip(-np.einsum("ij,ij->i", dh, n), 0.0, 1.0)
-    footprint = t[idx] * pixel_angle / np.maximum(cos_v, 0.3)   # pixel size on the surface (m)
+        return out, t, prim
+    dh, th, tri, n = d[idx], t[idx], prim[idx], nrm[idx]
+    facing = _dot32(n, dh)
+    n *= np.where(facing > 0, _F32(-1), _F32(1))[:, None]   # normals face the viewer
+    cos_v = np.minimum(np.abs(facing), _F32(1))
+    p = dh * th[:, None]
+    p += np.asarray(origin, _F32)
+    footprint = th * _F32(pixel_angle) / np.maximum(cos_v, _F32(0.3))  # pixel size on the surface
     col = _surface_radiance(scene, rc, p, tri, n, light, cfg, nthreads, shadows=True,
                             occlusion=cfg.ambient_occlusion, footprint=footprint)
-    gloss = np.clip(np.asarray(scene.glossiness(tri), dtype=np.float64), 0, 1)
-    g = gloss > 0.02
-    if g.any():
-        cg = cos_v[g]
-        fresnel = 0.12 + 0.88 * (1.0 - cg) ** 5
-        k = gloss[g] * fresnel
-        r = _unit(dh[g] + 2.0 * cg[:, None] * n[g])
+    gloss = scene.glossiness(tri)
+    g = np.flatnonzero(gloss > 0.02)
+    if g.size:
+        cg, ng, gg = cos_v[g], n[g], gloss[g]
+        k = gg * (_F32(0.12) + _F32(0.88) * (_F32(1) - cg) ** 5)          # Fresnel (Schlick)
+        r = dh[g] + (_F32(2) * cg)[:, None] * ng
+        r /= np.sqrt(_dot32(r, r))[:, None]
         # mirrors (glass, car paint, metal) reflect ray-traced surroundings; faint gloss only the sky
-        mirror = gloss[g] >= 0.1 if cfg.reflections else np.zeros(len(r), bool)
-        refl = np.empty((len(r), 3))
-        if (~mirror).any():
-            refl[~mirror] = sky_radiance(r[~mirror], light)
+        mirror = gg >= 0.1 if cfg.reflections else np.zeros(g.size, bool)
+        refl = np.empty((g.size, 3), _F32)
+        if not mirror.all():
+            with _stage("sky"):
+                refl[~mirror] = sky_radiance(r[~mirror], light)
         if mirror.any():
-            refl[mirror] = _reflected(scene, rc, (p[g] + n[g] * 0.01)[mirror], r[mirror], light,
-                                      cfg, nthreads, pixel_angle, t[idx][g][mirror])
-        lit = _dot(n[g], light.sun_dir) > 0
-        glint = np.exp((_dot(r, light.sun_dir) - 1.0) / 0.0015) * lit
-        col[g] = col[g] * (1 - k)[:, None] + refl * k[:, None] + \
-            (gloss[g] * glint)[:, None] * light.sun_rgb * 2.0
+            m = np.flatnonzero(mirror)
+            refl[m] = _reflected(scene, rc, p[g[m]] + _F32(_RAY_OFFSET_M) * ng[m], r[m], light,
+                                 cfg, nthreads, pixel_angle, th[g[m]])
+        sun = light.sun_dir.astype(_F32)
+        glint = np.exp((_dot32(r, sun) - _F32(1)) / _F32(0.0015)) * (_dot32(ng, sun) > 0)
+        c = col[g]
+        c *= (_F32(1) - k)[:, None]
+        c += refl * k[:, None]
+        c += (gg * glint)[:, None] * (light.sun_rgb * 2.0).astype(_F32)
+        col[g] = c
     out[idx] = col
-    return out
+    return out, t, prim
 
 
 def _surface_radiance(scene, rc, p, tri, n, light: Lighting, cfg: CameraConfig, nthreads: int,
                       shadows: bool, occlusion: bool, footprint=None) -> np.ndarray:
-    albedo = np.asarray(scene.albedo(p, tri, n, footprint=footprint), dtype=np.float64)
+    """Lit surface colour (N, 3) float32: albedo x (sky and ground ambient, darkened where a short ray
+    towards the sky is blocked, + sun x cos x shadow ray)."""
+    with _stage("albedo"):
+        albedo = scene.albedo(p, tri, footprint=footprint)
     n_up = -n[:, 2]
-    ambient_vis = np.ones(len(p))
+    # sky light from above, bounce light from below: a + b * n_up per channel
+    amb_a = (light.sky_ambient_rgb * 0.55 + light.ground_rgb * 0.5).astype(_F32)
+    amb_b = (light.sky_ambient_rgb * 0.45 - light.ground_rgb * 0.5).astype(_F32)
+    irr = n_up[:, None] * amb_b
+    irr += amb_a
     if occlusion:
-        up = np.array([0.0, 0.0, -1.0])
-        a = _unit(n + 0.9 * up)
-        a[~np.isfinite(a).all(axis=1)] = up
         # one deterministic ray towards the sky side of the normal: darkens recesses (under lintels,
         # inside window reveals), the ground under cars and corners, without sampling noise
-        ambient_vis = 1.0 - 0.6 * _occluded(rc, p + n * 0.01, a, 2.5, nthreads)
-    sky = light.sky_ambient_rgb * (0.55 + 0.45 * n_up)[:, None]
-    ground = light.ground_rgb * (0.5 - 0.5 * n_up)[:, None]
-    irr = (sky + ground) * ambient_vis[:, None]
+        a = n.copy()
+        a[:, 2] -= _F32(0.9)                                  # n + 0.9 up, |.|^2 = 1.81 + 1.8 n_up
+        a /= np.sqrt(_F32(1.81) + _F32(1.8) * n_up)[:, None]
+        with _stage("occlusion rays"):
+            blocked = _occluded(rc, p + _F32(_RAY_OFFSET_M) * n, a, _OCCLUSION_M, nthreads)
+        irr *= (_F32(1) - _F32(_OCCLUSION_DARKENING) * blocked)[:, None]
     if light.sun_rgb.max() > 0:
-        ndl = _dot(n, light.sun_dir)
-        lit = ndl > 0
-        vis = np.zeros(len(p))
-        if shadows and lit.any():
-            li = np.nonzero(lit)[0]
+        direct = np.maximum(_dot32(n, light.sun_dir), _F32(0))
+        lit = np.flatnonzero(direct > 0)
+        if shadows and lit.size:
             # a shadow ray that has climbed above the highest vertex can hit nothing: stop it there
             sin_el = max(-light.sun_dir[2], 1e-3)
-            climb = _scene_top_up(scene) + 0.5 + float(p[li, 2].max())
-            occ = _occluded(rc, p[li] + n[li] * 0.01, np.broadcast_to(light.sun_dir, (li.size, 3)),
-                            min(climb / sin_el, 1e4), nthreads)
-            vis[li] = ~occ
-        else:
-            vis[lit] = 1.0
-        irr = irr + light.sun_rgb * (np.clip(ndl, 0, None) * vis)[:, None]
-    return albedo * irr
+            climb = _scene_top_up(scene) + 0.5 + float(p[lit, 2].max())
+            with _stage("shadow rays"):
+                shadowed = _occluded(rc, p[lit] + _F32(_RAY_OFFSET_M) * n[lit],
+                                     np.broadcast_to(light.sun_dir.astype(_F32), (lit.size, 3)),
+                                     min(climb / sin_el, 1e4), nthreads)
+            direct[lit[shadowed]] = 0
+        irr += direct[:, None] * light.sun_rgb.astype(_F32)
+    albedo *= irr
+    return albedo
 
 
 _TOPS: "weakref.WeakKeyDictionary" = None
@@ -958,42 +1051,47 @@ def _scene_top_up(scene) -> float:
 def _reflected(scene, rc, p, r, light: Lighting, cfg: CameraConfig, nthreads: int,
                pixel_angle: float, t_before: np.ndarray) -> np.ndarray:
     """What a glossy surface mirrors: the sky, or a surface lit without shadow or occlusion rays."""
-    t, prim, nrm = _cast(rc, p, r, nthreads)
+    with _stage("reflection cast"):
+        t, prim, nrm = _cast(rc, p, r, nthreads, exact=False)
     hit = np.isfinite(t)
-    out = np.empty((len(r), 3))
-    if (~hit).any():
-        out[~hit] = sky_radiance(r[~hit], light)
+    out = np.empty((len(r), 3), _F32)
+    if not hit.all():
+        with _stage("sky"):
+            out[~hit] = sky_radiance(r[~hit], light)
     if hit.any():
-        n = nrm[hit]
-        n = np.where((np.einsum("ij,ij->i", n, r[hit]) > 0)[:, None], -n, n)
-        q = p[hit] + r[hit] * t[hit, None]
-        fp = (t_before[hit] + t[hit]) * pixel_angle          # the mirrored pixel's footprint
-        out[hit] = _surface_radiance(scene, rc, q, prim[hit], n, light, cfg, nthreads,
-                                     shadows=False, occlusion=False, footprint=fp) * 0.8
+        h = np.flatnonzero(hit)
+        n, rh, th = nrm[h], r[h], t[h]
+        n *= np.where(_dot32(n, rh) > 0, _F32(-1), _F32(1))[:, None]
+        q = rh * th[:, None]
+        q += p[h]
+        fp = (t_before[h] + th) * _F32(pixel_angle)           # the mirrored pixel's footprint
+        out[h] = _surface_radiance(scene, rc, q, prim[h], n, light, cfg, nthreads,
+                                   shadows=False, occlusion=False, footprint=fp) * _F32(0.8)
     return out
 
 
 def _sensor(img: np.ndarray, light: Lighting, cfg: CameraConfig, seed: int):
     """Auto-exposure, white balance, Bayer sampling, shot + read noise, tone curve -> raw uint8."""
     g = np.random.default_rng(seed)
-    lum = 0.2126 * img[..., 0] + 0.7152 * img[..., 1] + 0.0722 * img[..., 2]
-    key = float(np.exp(np.mean(np.log(lum + 1e-4))))
+    lum = _F32(0.2126) * img[..., 0] + _F32(0.7152) * img[..., 1] + _F32(0.0722) * img[..., 2]
+    key = float(np.exp(np.mean(np.log(lum + _F32(1e-4)), dtype=np.float64)))
     required = light.exposure_key / max(key, 1e-6)
     exposure = min(required, light.max_exposure)
     gain = float(np.clip(required / exposure, 1.0, light.max_gain))
-    balanced = img * (light.white_balance.astype(np.float32) * np.float32(exposure))
-    raw = np.empty(img.shape[:2], dtype=np.float64)
-    raw[0::2, 0::2] = balanced[0::2, 0::2, 0]      # rggb
-    raw[0::2, 1::2] = balanced[0::2, 1::2, 1]
-    raw[1::2, 0::2] = balanced[1::2, 0::2, 1]
-    raw[1::2, 1::2] = balanced[1::2, 1::2, 2]
-    electrons = np.clip(raw, 0.0, 1.2) * cfg.full_well_e
-    electrons = electrons + np.sqrt(electrons) * g.standard_normal(raw.shape) + \
-        cfg.read_noise_e * g.standard_normal(raw.shape)
-    v = np.clip(electrons / cfg.full_well_e * gain, 0.0, None)
-    v = v * (1.0 + v / 4.0) / (1.0 + v)            # soft shoulder (white at ~1.3)
-    v = np.clip(v / 0.72, 0.0, 1.0) ** (1 / 2.2)
-    return np.round(v * 255.0).astype(np.uint8), exposure * gain
+    wb = (light.white_balance * exposure).astype(_F32)
+    raw = np.empty(img.shape[:2], dtype=_F32)
+    raw[0::2, 0::2] = img[0::2, 0::2, 0] * wb[0]        # rggb
+    raw[0::2, 1::2] = img[0::2, 1::2, 1] * wb[1]
+    raw[1::2, 0::2] = img[1::2, 0::2, 1] * wb[1]
+    raw[1::2, 1::2] = img[1::2, 1::2, 2] * wb[2]
+    full = _F32(cfg.full_well_e)
+    electrons = np.clip(raw, _F32(0), _F32(1.2)) * full
+    electrons += np.sqrt(electrons) * g.standard_normal(raw.shape, dtype=_F32)
+    electrons += _F32(cfg.read_noise_e) * g.standard_normal(raw.shape, dtype=_F32)
+    v = np.maximum(electrons * _F32(gain / cfg.full_well_e), _F32(0))
+    v = v * (_F32(1) + v * _F32(0.25)) / (_F32(1) + v)    # soft shoulder (white at ~1.3)
+    v = np.minimum(v * _F32(1 / 0.72), _F32(1)) ** _F32(1 / 2.2)
+    return np.round(v * _F32(255)).astype(np.uint8), exposure * gain
 
 
 # ================================================================================== planning
@@ -1504,6 +1602,19 @@ def ensure_world(preset: str = "small", seed: int = 0, root=None, runs: int | No
     if (out / "world.json").exists():
         w = World(out)
         if w.preset == preset and w.seed == seed:
+            overrides = {k: v for k, v in kwargs.items()
+                         if k not in ("overwrite", "config", "show_progress")}
+            try:
+                expected = None if kwargs.get("config") is not None else WorldConfig.preset_config(
+                    preset, runs=runs, ins_error=ins_error, **overrides).to_dict()
+            except ConfigError:
+                expected = None
+            if expected is not None and w.world_config.to_dict() != expected:
+                # a world cached by an older version of the kit: still valid, but not what this
+                # version's preset generates (its numbers differ from the documented ones)
+                warnings.warn(f"the cached world {out} was generated with other {preset!r} preset "
+                              f"settings than this version of mmn uses; delete the folder to "
+                              f"regenerate it", MMNWarning, stacklevel=2)
             return w
     return generate_world(out, preset=preset, seed=seed, runs=runs, ins_error=ins_error,
                           workers=workers, **kwargs)

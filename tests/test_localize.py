@@ -440,3 +440,126 @@ def test_success_curves_table_and_plot(tmp_path):
     fig = L.plot_success_curves({"honest": recs, "paper": groups[("b", "paper")]})
     fig.savefig(tmp_path / "curves.png")
     assert (tmp_path / "curves.png").stat().st_size > 0
+
+
+# ================================================================================== driver pieces
+def test_mutual_mask_matches_brute_force():
+    g = np.random.default_rng(11)
+    pd, vd = g.normal(size=(40, 8)), g.normal(size=(25, 8))
+    idx, _ = L.top_k(pd, vd, 5)
+    for kb in (1, 3):
+        m = L.mutual_mask(pd, vd, idx, kb)
+        d = ((pd[:, None] - vd[None]) ** 2).sum(-1)
+        for p in range(40):
+            for j, v in enumerate(idx[p]):
+                assert m[p, j] == (p in np.argsort(d[:, v], kind="stable")[:kb])
+    assert L.mutual_mask(pd[:0], vd, idx[:0], 1).shape == (0, 5)
+    c = L.build_correspondences("honest", idx, None, g.uniform(0, 99, (40, 2)), g.normal(size=(25, 3)),
+                                mask=L.mutual_mask(pd, vd, idx, 1))
+    assert len(c) == L.mutual_mask(pd, vd, idx, 1).sum()
+
+
+def test_settings_and_scaled_threshold():
+    assert L.get_settings("paper") == L.LocalizationSettings()
+    s = L.get_settings("paper", k=3, reproj_px="scaled")
+    assert s.k == 3 and s.reproj_for(np.diag([125.0, 125.0, 1.0])) == pytest.approx(2.5)
+    assert L.get_settings({"k": 2}).k == 2
+    assert L.get_settings(None) == L.SETTINGS[L.DEFAULT_SETTINGS]
+    assert "sampler" not in s.estimator_options("epnp", K) and s.estimator_options("magsac", K)["sampler"]
+    for bad in ("nope", {"k": 0}, {"sampler": "lo"}):
+        with pytest.raises((ConfigError, TypeError)):
+            L.get_settings(bad)
+
+
+def test_sift_map_topk_takes_the_nearest_descriptor_per_keypoint():
+    g = np.random.default_rng(12)
+    desc = g.normal(size=(30, 128)).astype(np.float32)
+    kp = np.repeat(np.arange(10), 3)                     # 3 views per keypoint
+    smap = L.SiftMap(desc, kp, views=3, runs=["a"], registered="truth")
+    q = desc[[4, 17, 29]] + 0.01                         # near rows of keypoints 1, 5, 9
+    q = np.r_[q, np.full((1, 128), np.nan, np.float32)]  # one query OpenCV could not describe
+    idx, dist = L.sift_map_topk(q, smap, num_keypoints=12, k=4)
+    assert idx.shape == (4, 4)
+    assert idx[:3, 0].tolist() == [1, 5, 9]
+    for row in idx:
+        assert len(set(row)) == 4 and set(row) <= set(range(10))   # distinct, described keypoints only
+    d_all = ((q[0][None].astype(float) - desc) ** 2).sum(1)
+    per_kp = [d_all[kp == j].min() for j in range(10)]
+    np.testing.assert_allclose(dist[0], np.sort(per_kp)[:4], rtol=1e-5)
+    assert np.isinf(dist[3]).all()
+    empty = L.SiftMap(np.zeros((0, 128), np.float32), np.zeros(0, int), 0, [], "ins")
+    assert L.sift_map_topk(q, empty, 12, 4)[0].shape == (4, 0)
+
+
+class _FakeQuery:
+    """What the driver reads from a mmn.dataset.TestQuery, built from a synthetic query."""
+
+    def __init__(self, sq=None, keypoints=None, points3d=None, gt_pairs=None, name="q"):
+        self.keypoints = (np.c_[sq.kp2d, np.full(len(sq.kp2d), 1.5), np.zeros(len(sq.kp2d))]
+                          if keypoints is None else keypoints)
+        self.points3d = sq.kp3d if points3d is None else points3d
+        self.gt_pairs = sq.gt_pairs if gt_pairs is None else gt_pairs
+        self.K = K
+        self.T_submap_camera = sq.T_world_camera if sq is not None else np.eye(4)
+        self.run, self.submap, self.camera, self.timestamp, self.image_id = "t", 0, "mono_left", 1, name
+
+    def image(self):
+        return (np.random.default_rng(0).uniform(0, 255, (1024, 1024, 3))).astype(np.uint8)
+
+
+def _descriptors(sq, dim=32, noise=0.05, seed=0):
+    """Patch/volume descriptors that retrieve the true volume first for matchable patches."""
+    g = np.random.default_rng(seed)
+    vd = g.normal(size=(len(sq.kp3d), dim))
+    pd = g.normal(size=(len(sq.kp2d), dim))
+    pd[sq.gt_pairs[:, 0]] = vd[sq.gt_pairs[:, 1]] + noise * g.normal(size=(len(sq.gt_pairs), dim))
+    return pd, vd
+
+
+def test_localize_test_query_runs_every_protocol_and_estimator():
+    sq = L.synthetic_query(seed=2, key=0, num_patches=120, num_volumes=300, num_visible=150)
+    q = _FakeQuery(sq)
+    pd, vd = _descriptors(sq)
+    smap = L.SiftMap(np.zeros((0, 128), np.float32), np.zeros(0, int), 0, [], "ins")
+    # top-2: 30 % correct candidates, within the paper's EPnP budget (5000 iterations)
+    recs = L.localize_test_query(q, pd, vd, estimators=("magsac", "epnp"),
+                                 settings=L.get_settings("paper", k=2), sift_map=smap)
+    assert [(r.protocol, r.estimator) for r in recs] == [(p, e) for p in L.ALL_PROTOCOLS
+                                                         for e in ("magsac", "epnp")]
+    by = {(r.protocol, r.estimator): r for r in recs}
+    for e in ("magsac", "epnp"):
+        assert by[("honest", e)].success((0.5, 2.0))       # good descriptors: localised precisely
+        assert by[("oracle", e)].success((0.5, 2.0))
+        assert not by[("random", e)].success()
+        assert by[("sift_map", e)].failure == "too_few_correspondences"   # an empty SIFT map
+    assert by[("honest", "magsac")].frame["num_patches"] == 120
+    json.dumps([r.to_dict() for r in recs], allow_nan=False)
+    with pytest.raises(ConfigError):
+        L.localize_test_query(q, pd, vd, protocols=("sift_map",))   # needs a SIFT map
+
+
+def test_driver_degenerate_frames_are_recorded_failures():
+    sq = L.synthetic_query(seed=3, key=0, num_patches=60, num_volumes=100, num_visible=60)
+    pd, vd = _descriptors(sq)
+    smap = L.SiftMap(np.zeros((0, 128), np.float32), np.zeros(0, int), 0, [], "ins")
+    line = np.c_[np.linspace(5, 40, 100), np.linspace(-3, 6, 100), np.full(100, -1.0)]
+    cases = {
+        "no keypoints": (_FakeQuery(sq, keypoints=np.zeros((0, 4)), gt_pairs=np.zeros((0, 2), int)),
+                         pd[:0], vd, "too_few_correspondences"),
+        "empty database": (_FakeQuery(sq, points3d=np.zeros((0, 3)), gt_pairs=np.zeros((0, 2), int)),
+                           pd, vd[:0], "too_few_correspondences"),
+        "three keypoints": (_FakeQuery(sq, keypoints=np.c_[sq.kp2d[:3], np.ones((3, 2))],
+                                       gt_pairs=sq.gt_pairs[sq.gt_pairs[:, 0] < 3]),
+                            pd[:3], vd, "too_few_correspondences"),
+        "collinear map": (_FakeQuery(sq, points3d=line), pd, vd, "degenerate_3d"),
+    }
+    for name, (q, p, v, code) in cases.items():
+        recs = L.localize_test_query(q, p, v, estimators=("magsac", "epnp"), sift_map=smap)
+        assert len(recs) == 2 * len(L.ALL_PROTOCOLS), name
+        for r in recs:
+            assert r.status in ("failed", "skipped"), (name, r.protocol)
+            expect = "too_few_correspondences" if r.protocol == "sift_map" else code  # empty SIFT map
+            assert r.status == "skipped" or r.failure == expect, (name, r.protocol, r.failure, r.reason)
+        s = L.summarize([r for r in recs if r.estimator == "magsac"])
+        assert s["successes"] == 0
+        json.dumps(s, allow_nan=False)

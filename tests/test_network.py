@@ -324,3 +324,17 @@ def test_network_cli_prints_the_architecture(capsys):
     assert network.main(["--preset", "tiny"]) == 0
     out = capsys.readouterr().out
     assert "conv4_3" in out and "max pool" in out and "differs from the paper" in out
+
+
+def test_architecture_table_follows_a_real_forward_pass():
+    for preset in ("tiny", "cpu"):
+        model = MatchNet(PRESETS[preset])
+        rows = network.architecture_table(model)
+        trace = shape_trace(model, batch_size=1)
+        assert [(r["layer"], (1, *r["shape"])) for r in rows if r["branch"] == "image"] == trace["image_branch"]
+        assert [(r["layer"], (1, *r["shape"])) for r in rows if r["branch"] == "point"] == trace["point_branch"]
+        assert all(r["values"] == int(np.prod(r["shape"])) for r in rows)
+        text = network.format_architecture_table(model)
+        total = sum(p.numel() for p in model.parameters())
+        assert f"MatchNet (total)" in text and f"{total:,}" in text
+        assert "conv4_3" in text and "max pool" in text

@@ -339,3 +339,181 @@ def test_two_process_data_parallel_replicas_stay_identical(tmp_path):
     # 4 steps x 2 ranks x 4 triplets: the log holds rank 0's steps only
     steps = [json.loads(l) for l in (out / "log.jsonl").read_text().splitlines()]
     assert [s["step"] for s in steps if s["kind"] == "step"] == [1, 2, 3, 4]
+
+
+# ------------------------------------------------------------------------ the tiny world's dataset
+@pytest.fixture(scope="session")
+def tiny_world_dataset():
+    """The tiny world's 2D-3D patch dataset (generated once and cached in mmn.utils.data_root())."""
+    from mmn import dataset as D, world as W
+
+    with __import__("warnings").catch_warnings():
+        __import__("warnings").simplefilter("ignore", T.MMNWarning)
+        return D.ensure_dataset(W.ensure_world("tiny", seed=0)).root
+
+
+def test_tiny_preset_learns_on_the_tiny_worlds_pairs(tiny_world_dataset, tmp_path):
+    """A learning signal on real mined pairs (not a timing): after 200 steps of the tiny preset, the
+    training pairs' recall@5 among all volumes of their submap is at least 3x chance.
+
+    Augmentation off and in-batch hardest negatives on: in 200 steps from scratch, the random z
+    rotation keeps the tiny model (no T-Nets) at chance and the authors' negatives (other submaps)
+    barely teach within-submap retrieval (measured: recall@5 0.30 / 0.32 vs 0.94 here, chance 0.24).
+    """
+    from mmn.dataset import RetrievalSet, TripletDataset
+
+    num_points = PRESETS["tiny"].num_points
+    train_set = TripletDataset(tiny_world_dataset, split="train", num_points=num_points, seed=0)
+    pairs = RetrievalSet(tiny_world_dataset, split="train", num_points=num_points, seed=0)
+    torch.manual_seed(T.derive_seed(0, "init"))
+    before = T.evaluate_retrieval(MatchNet(PRESETS["tiny"]), pairs)
+    res = T.train(_config(tmp_path / "tiny-world", batch_size=32, epochs=100, max_steps=200, augment=False,
+                          hard_negatives=True, val_every=0), dataset=train_set, val_set=False)
+    after = T.evaluate_retrieval(res.model, pairs)
+    assert after["queries"] == len(train_set) and after["chance@5"] == before["chance@5"]
+    assert after["recall@5"] >= 3 * after["chance@5"], (before, after)
+    assert after["recall@1"] >= 3 * after["chance@1"], (before, after)
+    assert before["recall@5"] < 2 * before["chance@5"], before       # the untrained model is not
+    loss = res.steps["loss"]
+    assert np.mean(loss[-20:]) < np.mean(loss[:20]) - 0.1
+
+
+def test_validation_triplets_and_distances_on_the_tiny_world(tiny_world_dataset):
+    num_points = PRESETS["tiny"].num_points
+    val = T.validation_triplets(tiny_world_dataset, num_points=num_points)
+    assert val.split == "val" and len(val) > 0
+    t = val.volumes_table
+    for i in range(len(val)):                  # never the same place as the positive
+        v, n = int(val.pair_volume[i]), val.negative(i)
+        assert n != v and np.linalg.norm(t.position[n] - t.position[v]) > val.false_negative_radius_m
+    torch.manual_seed(0)
+    model = MatchNet(PRESETS["tiny"])
+    d_pos, d_neg = T.sample_distances(model, val, n=40, seed=1)
+    assert d_pos.shape == d_neg.shape == (min(40, len(val)),)
+    assert ((d_pos >= 0) & (d_pos <= 2 + 1e-5) & (d_neg >= 0) & (d_neg <= 2 + 1e-5)).all()  # unit vectors
+    again = T.sample_distances(model, val, n=40, seed=1)
+    np.testing.assert_array_equal(again[0], d_pos)
+
+
+# ---------------------------------------------------------------------------- notebook helpers
+def test_triplet_accuracy_and_histograms():
+    assert T.triplet_accuracy([0.1, 0.5, 0.9, 0.3], [0.2, 0.4, 1.0, 0.3]) == pytest.approx(0.5)  # ties fail
+    with pytest.raises(ConfigError):
+        T.triplet_accuracy([0.1], [0.1, 0.2])
+    import matplotlib.pyplot as plt
+
+    g = np.random.default_rng(0)
+    fig = T.plot_distance_histograms({"before": (g.random(50), g.random(50)),
+                                      "after": (g.random(50) * 0.5, 1 + g.random(50) * 0.5)})
+    titles = [ax.get_title() for ax in fig.axes]
+    assert len(titles) == 2 and "100%" in titles[1]     # after: every d_pos < every d_neg
+    plt.close(fig)
+
+
+class _OracleModel:
+    """Descriptors that put every patch on its true volume (encoded in pixel (0, 0) / point 0),
+    except patch 0, which lands on volume 3."""
+
+    def __init__(self, true_of):
+        self.true_of = true_of
+
+    def embed_patches(self, patches, batch_size=0):
+        return np.stack([_onehot(3 if int(p) == 0 else self.true_of[int(p)]) for p in patches[:, 0, 0, 0]])
+
+    def embed_volumes(self, vols, batch_size=0):
+        return np.stack([_onehot(int(v[0, 0])) for v in vols])
+
+
+class _FakeRetrievalSet:
+    def __init__(self):
+        self.groups = [{"patches": np.arange(3), "volumes": np.arange(6), "true": np.array([0, 1, 2])},
+                       {"patches": np.arange(3, 5), "volumes": np.arange(6, 10), "true": np.array([1, 3])}]
+        self.true_of = {0: 0, 1: 1, 2: 2, 3: 7, 4: 9}
+
+    def patches(self, idx):
+        out = np.zeros((len(idx), 3, 8, 8), np.uint8)
+        out[:, 0, 0, 0] = idx
+        return out
+
+    def volumes(self, idx):
+        out = np.zeros((len(idx), 4, 3), np.float32)
+        out[:, 0, 0] = idx
+        out[:, 1:, :] = 0.5
+        return out
+
+
+def test_nearest_neighbours_mark_the_ground_truth_pair():
+    val = _FakeRetrievalSet()
+    ex = T.nearest_neighbours(_OracleModel(val.true_of), val, n=5, k=3, seed=0)
+    assert sorted(e["patch_index"] for e in ex) == [0, 1, 2, 3, 4]
+    for e in ex:
+        p = e["patch_index"]
+        assert e["true_volume"] == val.true_of[p] and len(e["retrieved"]) == 3
+        assert e["volumes"].shape == (4, 4, 3) and e["volumes"][-1, 0, 0] == e["true_volume"]
+        assert np.all(np.diff(e["distances"]) >= 0)
+        if p == 0:       # retrieves volume 3 first: wrong; the true volume 0 is not at rank 1
+            assert e["retrieved"][0] == 3 and not e["correct"][0] and e["true_rank"] > 0
+            assert e["correct"].sum() == int(0 in e["retrieved"])
+        else:            # the true volume first, marked correct, the others wrong
+            assert e["retrieved"][0] == val.true_of[p] and e["correct"].tolist() == [True, False, False]
+            assert e["true_rank"] == 0 and e["distances"][0] == pytest.approx(0.0, abs=1e-6)
+        assert set(e["retrieved"]) <= set(val.groups[e["group"]]["volumes"])   # only its submap
+    assert T.nearest_neighbours(_OracleModel(val.true_of), val, n=2, seed=0)[0]["patch_index"] == \
+        T.nearest_neighbours(_OracleModel(val.true_of), val, n=2, seed=0)[0]["patch_index"]
+    import matplotlib.pyplot as plt
+
+    fig = T.plot_nearest_neighbours(ex[:2])
+    assert len(fig.axes) == 2 * 5
+    assert {a.get_title().split("\n")[0] for a in fig.axes} >= {"top-1: correct", "top-1: wrong"}
+    plt.close(fig)
+
+
+def test_checkpoint_report(base_run, tmp_path):
+    assert "no shipped checkpoint" in T.checkpoint_report(None)
+    assert "no checkpoint at" in T.checkpoint_report(tmp_path / "absent.pt")
+    report = T.checkpoint_report(base_run.run_dir / "best.pt")
+    best = T.read_checkpoint(base_run.run_dir / "best.pt")["metrics"]["best"]
+    assert "preset tiny" in report and "python -m mmn train" in report
+    assert f"best: recall@1 {best['recall@1']:.3f} (chance {best['chance@1']:.3f})" in report
+    assert f"recall@5 {best['recall@5']:.3f} (chance {best['chance@5']:.3f})" in report
+    dst = T.export_checkpoint(base_run.run_dir / "best.pt", tmp_path / "shipped.pt",
+                              extra_metrics={"test": {"recall@1": 0.25, "recall@5": 0.5, "chance@1": 0.01,
+                                                      "chance@5": 0.05}})
+    assert "test: recall@1 0.250 (chance 0.010), recall@5 0.500 (chance 0.050)" in T.checkpoint_report(dst)
+
+
+def test_loss_curve_png_leaves_pyplot_alone(base_run, tmp_path):
+    import matplotlib
+    import matplotlib.pyplot as plt
+
+    backend, open_figs = matplotlib.get_backend(), plt.get_fignums()
+    path = T.plot_loss_curve(base_run.steps, base_run.epochs, tmp_path / "curve.png")
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert matplotlib.get_backend() == backend and plt.get_fignums() == open_figs
+    fig = T.draw_loss_curve(base_run.steps, base_run.epochs)
+    assert [a.get_title() for a in fig.axes][0] == "training loss"
+    plt.close(fig)
+
+
+def test_checkpoints_refuse_pickled_objects(base_run, tmp_path):
+    """weights_only=True: a checkpoint smuggling an arbitrary object is refused, not unpickled."""
+    ckpt = torch.load(base_run.run_dir / "last.pt", weights_only=True)
+    ckpt["metrics"] = _Unpicklable()
+    torch.save(ckpt, tmp_path / "evil.pt")
+    with pytest.raises(CheckpointError, match="weights-only"):
+        T.load_checkpoint(tmp_path / "evil.pt")
+
+
+class _Unpicklable:
+    pass
+
+
+def test_augmentation_is_applied_in_training(base_run, tmp_path):
+    plain = _run(tmp_path / "plain", max_steps=3, augment=False, val_set=False)
+    assert plain.steps["loss"] != base_run.steps["loss"][:3]
+    assert "--no-augment" in T.read_checkpoint(tmp_path / "plain" / "last.pt")["command"]
+
+
+def test_paper_preset_trains_with_adam_at_the_papers_rate():
+    cfg = T.TrainConfig(preset="paper").resolved()
+    assert cfg.lr == T.PAPER_LEARNING_RATE == 6e-5 and cfg.batch_size == 64 and cfg.epochs == 20

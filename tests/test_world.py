@@ -7,11 +7,14 @@ from __future__ import annotations
 
 import hashlib
 import math
+import warnings
 import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from mmn.errors import MMNWarning
 
 from mmn import classes, world as W
 from mmn.errors import ConfigError, MissingFileError
@@ -284,7 +287,7 @@ def test_ins_error_statistics(short_world):
     assert white[5] == pytest.approx(math.radians(cfg.heading_noise_deg), rel=0.2)
     assert white[3] == pytest.approx(math.radians(cfg.attitude_noise_deg), rel=0.2)
     # the drift process: ensemble statistics of the generator over many traversals
-    t = np.arange(0, 150, 0.02)
+    t = np.arange(0, max(150.0, 2.5 * cfg.position_drift_tau_s), 0.02)   # spans the correlation time
     e = np.stack([W.ins_error(cfg, t, 0, k) for k in range(150)])
     std = e[:, ::500].std(axis=0).mean(axis=0)         # per component, averaged over time
     expect_pos = math.hypot(cfg.position_drift_m, cfg.position_noise_m)
@@ -439,7 +442,13 @@ def test_ensure_world_reuses(tmp_path, monkeypatch):
                        show_progress=False)
     assert w.path == tmp_path / "worlds" / "fixture-seed2"
     stamp = (w.path / "world.json").stat().st_mtime_ns
-    again = W.ensure_world("fixture", 2, workers=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")      # the same settings: reused silently
+        same = W.ensure_world("fixture", 2, workers=1, drive_route_length_m=20.0, camera_size=32)
+    assert same.path == w.path
+    # other settings (here the plain preset): the cached world is reused, with a warning
+    with pytest.warns(MMNWarning, match="other 'fixture' preset settings"):
+        again = W.ensure_world("fixture", 2, workers=1)
     assert again.path == w.path and (w.path / "world.json").stat().st_mtime_ns == stamp
 
 

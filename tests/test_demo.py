@@ -1,0 +1,187 @@
+"""The end-to-end demo and `python -m mmn evaluate` on the mining fixture world (mmn.demo,
+mmn.localize.evaluate): results.json's shape, the oracle against ground truth, the SIFT map,
+and degenerate test data (an empty database, an image without keypoints) through the driver."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from mmn import dataset as D
+from mmn import demo
+from mmn import localize as L
+from mmn import train as T
+from mmn.errors import CheckpointError, MissingFileError, MMNWarning
+
+from test_retrieval import demo_dataset, untrained_model
+
+REQUIRED = ("success_rate", "median_t_m", "median_r_deg", "frames")
+FAST = L.get_settings(iterations=3000)
+
+
+@pytest.fixture(scope="session")
+def info(tmp_path_factory):
+    return demo_dataset(tmp_path_factory)
+
+
+@pytest.fixture(scope="session")
+def checkpoint(info, tmp_path_factory):
+    """A tiny MatchNet trained for a few steps on the fixture dataset (seconds)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        out = tmp_path_factory.mktemp("tiny_run")
+        cfg = T.TrainConfig(data=str(info.root), preset="tiny", out=str(out), batch_size=16, epochs=1,
+                            max_steps=6, progress=False, checkpoint_every=0, val_every=0)
+        res = T.train(cfg)
+    finally:
+        torch.set_num_threads(n)
+    return res.last_checkpoint
+
+
+@pytest.fixture(scope="session")
+def demo_run(info, checkpoint, tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo_out")
+    lines = []
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        # RANSAC budget cut for the test's speed (the defaults are tested in test_localize.py)
+        results = demo.run_demo(dataset_dir=info.root, checkpoint=checkpoint, out=out, max_frames=16,
+                                settings=FAST, show_progress=False, log=lines.append)
+    finally:
+        torch.set_num_threads(n)
+    return out, results, "\n".join(lines)
+
+
+def test_results_json_shape(demo_run):
+    out, results, log = demo_run
+    on_disk = json.loads((out / "results.json").read_text())
+    assert set(on_disk["protocols"]) == {"honest", "paper", "oracle", "random", "sift_map"}
+    frames = {s["frames"] for s in on_disk["protocols"].values()}
+    assert len(frames) == 1                     # every protocol on the same frames
+    n = frames.pop()
+    assert 0 < n <= 16 and n == on_disk["info"]["frames_evaluated"]
+    assert on_disk["info"]["frame_stride"] > 1 and on_disk["info"]["frames_total"] > n
+    for name, s in on_disk["protocols"].items():
+        for key in REQUIRED:
+            assert key in s, (name, key)
+        assert 0.0 <= s["success_rate"] <= 1.0
+    for f in ("records.json", "table.md", "success_curves.png", "recall.png"):
+        assert (out / f).stat().st_size > 0
+    assert "honest" in log and "SIFT map" in log and "oracle" in log
+    assert f"evaluating {n} of" in log
+    records = json.loads((out / "records.json").read_text())
+    assert len(records) == 5 * n
+    assert not list(out.glob(".*.tmp*"))        # nothing half-written
+
+
+def test_oracle_localises_against_ground_truth(demo_run, info):
+    """Ground-truth pairs must localise: frames with enough of them succeed, precisely."""
+    out, results, _ = demo_run
+    records = [L.FrameRecord.from_dict(r) for r in json.loads((out / "records.json").read_text())]
+    oracle = [r for r in records if r.protocol == "oracle"]
+    enough = [r for r in oracle if r.frame["num_gt_pairs"] >= 8]
+    assert len(enough) >= 3
+    assert np.mean([r.success() for r in enough]) >= 0.9
+    assert np.median([r.t_m for r in enough if r.success()]) < 1.0
+    few = [r for r in oracle if r.frame["num_gt_pairs"] < 4]
+    assert all(r.failure == "too_few_correspondences" for r in few)
+    assert results["protocols"]["oracle"]["success_rate"] >= 0.5
+    # the paper protocol only ever uses true pairs, so it never does better than the oracle
+    paper = {r.frame["image_id"]: r for r in records if r.protocol == "paper"}
+    for r in oracle:
+        p = paper[r.frame["image_id"]]
+        assert p.num_correspondences <= r.num_correspondences
+
+
+def test_sift_map_baseline_is_built_from_the_mapping_traversals(info):
+    from mmn.world import World
+
+    world = World(info.world_path)
+    q = next(D.load_test_queries(info.root, num_points=8, submaps=[
+        (info.meta["world"]["test_run"], 0)]))
+    smap = L.build_sift_map(world, q.run, q.submap, q.points3d, q.image_size, q.points3d_true)
+    assert q.run not in smap.runs and len(smap.runs) == len(world.runs) - 1
+    assert smap.registered == "truth" and smap.views > 0 and len(smap) > 0
+    assert smap.descriptors.shape == (len(smap), 128) and smap.keypoint.max() < len(q.points3d)
+    # without the truth (real data): INS poses and a Lidar z-buffer, still a map
+    ins = L.build_sift_map(world, q.run, q.submap, q.points3d, q.image_size, None)
+    assert ins.registered == "ins" and len(ins) > 0
+    qd = L.query_sift_descriptors(q)
+    assert qd.shape == (len(q.keypoints), 128) and np.isfinite(qd).all(1).mean() > 0.9
+
+
+def _degenerate_copy(info, tmp_path):
+    """The fixture's test split with one submap emptied (no volumes) and one query without keypoints."""
+    root = tmp_path / "degenerate"
+    meta = json.loads((info.root / "dataset.json").read_text())
+    meta["world"]["path"] = str(info.world_path)
+    units = [e for e in meta["splits"]["test"] if e["run"] == meta["world"]["test_run"]][:2]
+    meta["splits"]["test"] = units
+    root.mkdir()
+    (root / "dataset.json").write_text(json.dumps(meta))
+    for e in units:
+        shutil.copytree(info.root / e["dir"] / "test", root / e["dir"] / "test")
+    empty = root / units[0]["dir"] / "test"
+    for name in ("keypoints.npy", "volumes.npy", "gt_pairs.npy"):
+        a = np.load(empty / name)
+        np.save(empty / name, a[:0])
+    t2 = root / units[1]["dir"] / "test"
+    q = np.load(t2 / "queries.npy")
+    qk = np.load(t2 / "query_keypoints.npy")
+    gt = np.load(t2 / "gt_pairs.npy")
+    a, n = int(q["first_keypoint"][0]), int(q["num_keypoints"][0])
+    keep = np.r_[np.arange(a), np.arange(a + n, len(qk))]
+    q["num_keypoints"][0] = 0
+    q["first_keypoint"][1:] -= n
+    gt = gt[(gt["keypoint"] < a) | (gt["keypoint"] >= a + n)]
+    gt["keypoint"][gt["keypoint"] >= a + n] -= n
+    np.save(t2 / "queries.npy", q)
+    np.save(t2 / "query_keypoints.npy", qk[keep])
+    np.save(t2 / "gt_pairs.npy", gt)
+    return root, units
+
+
+def test_empty_database_and_image_without_keypoints_through_the_driver(info, tmp_path):
+    root, units = _degenerate_copy(info, tmp_path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", MMNWarning)
+        ev = L.evaluate(root, untrained_model(), frame_stride=12, estimators=("magsac", "epnp"),
+                        settings=FAST, show_progress=False)
+    assert ev.info["frames_evaluated"] > 0
+    empty_db = [r for r in ev.records if r.frame["submap"] == units[0]["submap"]]
+    assert empty_db and all(r.frame["num_volumes"] == 0 for r in empty_db)
+    assert all(r.status in ("failed", "skipped") for r in empty_db)
+    assert {r.failure for r in empty_db} <= {"too_few_correspondences", "skipped"}
+    no_kp = [r for r in ev.records if r.frame["submap"] == units[1]["submap"] and r.frame["num_patches"] == 0]
+    assert len(no_kp) == 2 * len(L.ALL_PROTOCOLS)
+    assert all(r.status in ("failed", "skipped") for r in no_kp)
+    json.dumps(ev.results(), allow_nan=False)
+
+
+def test_evaluate_cli_writes_results(info, checkpoint, tmp_path, capsys):
+    out = tmp_path / "ev"
+    rc = L.main([str(info.root), "--checkpoint", str(checkpoint), "--protocols", "honest,oracle",
+                 "--frame-stride", "24", "--k", "3", "--out", str(out), "--no-progress"])
+    assert rc == 0
+    res = json.loads((out / "results.json").read_text())
+    assert set(res["protocols"]) == {"honest", "oracle"} and res["info"]["settings"]["k"] == 3
+    assert "wrote" in capsys.readouterr().out
+    with pytest.raises(MissingFileError):
+        L.main([str(tmp_path / "nothing"), "--checkpoint", str(checkpoint)])
+
+
+def test_demo_needs_a_checkpoint(tmp_path, monkeypatch):
+    monkeypatch.setattr(T, "default_checkpoint", lambda: None, raising=False)
+    with pytest.raises(CheckpointError):
+        demo.resolve_checkpoint(None)
+    with pytest.raises(MissingFileError):
+        demo.resolve_checkpoint(tmp_path / "missing.pt")
+    assert demo.choose_stride(100, 120) == 1 and demo.choose_stride(792, 120) == 7
+    assert demo.default_out("small", 3).as_posix() == "runs/demo-small-seed3"

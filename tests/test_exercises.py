@@ -1,0 +1,512 @@
+"""Exercises: strip (nbgrader's replacement), the notebooks' exercise cells, every checker, and that
+stripped notebooks fail exactly their checks while everything else still runs.
+
+Cost: the checker tests are pure Python (seconds). Two small kernels run the exercise cells of every
+notebook at once (stripped, then with the solutions); one stripped notebook (the cheapest) runs end
+to end through ``check_notebook`` on the tiny preset. The other notebooks' non-exercise cells are
+byte-identical to the committed ones, which nbval already executes, and a static check proves they
+never read a name an exercise cell binds; ``MMN_TEST_STRIPPED=all`` executes every stripped notebook.
+"""
+
+from __future__ import annotations
+
+import ast
+import json
+import os
+import re
+from pathlib import Path
+
+import nbformat
+import numpy as np
+import pytest
+import torch
+
+from mmn import exercises as X
+from mmn import geometry, localize, mining, network, retrieval
+from mmn.errors import ConfigError, DataFormatError
+
+NOTEBOOKS = Path(__file__).resolve().parent.parent / "notebooks"
+NOTEBOOK_PATHS = sorted(NOTEBOOKS.glob("[0-9][0-9]_*.ipynb"))
+WITH_EXERCISES = [p for p in NOTEBOOK_PATHS if X.list_exercises(nbformat.read(p, as_version=4))]
+#: executed end to end when stripped (the cheapest notebook with exercises on the tiny preset)
+FULL_RUN = os.environ.get("MMN_TEST_STRIPPED", "03_mining")
+
+
+def _code(src: str):
+    cell = nbformat.v4.new_code_cell(src)
+    return cell
+
+
+def _exercise_cells(gid: str, solution: str, check: str, title: str = "Exercise"):
+    cells = []
+    for role, cell in (("prompt", nbformat.v4.new_markdown_cell(f"### {title}")),
+                       ("solution", nbformat.v4.new_code_cell(solution)),
+                       ("check", nbformat.v4.new_code_cell(check))):
+        cell.metadata["nbgrader"] = X.nbgrader_metadata(role, gid if role == "solution" else f"{gid}-{role}")
+        cell.metadata["mmn"] = {"exercise": gid, "role": role}
+        cells.append(cell)
+    return cells
+
+
+# =============================================================================== strip
+def test_replace_solution_regions_like_nbgrader():
+    src = ("import numpy as np\n\n\ndef f(x):\n    \"\"\"doc\"\"\"\n    ### BEGIN SOLUTION\n"
+           "    y = x + 1\n    return y\n    ### END SOLUTION\n\nz = 1")
+    new, replaced = X.replace_solution_regions(src)
+    assert replaced
+    assert new == ("import numpy as np\n\n\ndef f(x):\n    \"\"\"doc\"\"\"\n    # YOUR CODE HERE\n"
+                   "    raise NotImplementedError()\n\nz = 1")
+    ns: dict = {}
+    exec(new, ns)
+    with pytest.raises(NotImplementedError):
+        ns["f"](1)
+    # markdown answers, hidden tests, nothing to replace
+    assert X.replace_solution_regions("a\n### BEGIN SOLUTION\nsecret\n### END SOLUTION", code=False) == \
+        ("a\nYOUR ANSWER HERE", True)
+    assert X.replace_solution_regions("check()\n### BEGIN HIDDEN TESTS\nassert x\n### END HIDDEN TESTS") == \
+        ("check()", True)
+    assert X.replace_solution_regions("x = 1") == ("x = 1", False)
+
+
+@pytest.mark.parametrize("bad", ["### BEGIN SOLUTION\nx", "### END SOLUTION",
+                                 "### BEGIN SOLUTION\n### BEGIN SOLUTION\n### END SOLUTION"])
+def test_unbalanced_markers_are_reported(bad):
+    with pytest.raises(DataFormatError, match="cell 3"):
+        X.replace_solution_regions(bad, where="nb.ipynb: cell 3: ")
+
+
+def test_strip_notebook_keeps_metadata_and_clears_outputs():
+    nb = nbformat.v4.new_notebook()
+    setup = _code("print('setup')")
+    setup.outputs = [nbformat.v4.new_output("stream", text="setup\n")]
+    setup.execution_count = 1
+    cells = _exercise_cells("ex-a", "def my_f(x):\n    ### BEGIN SOLUTION\n    return x\n    ### END SOLUTION",
+                            "import mmn.exercises")
+    cells[1].outputs = [nbformat.v4.new_output("stream", text="solution output\n")]
+    nb.cells = [setup] + cells
+    before = json.dumps(nb, sort_keys=True)
+    stripped, changed = X.strip_notebook(nb)
+    assert json.dumps(nb, sort_keys=True) == before              # the input is untouched
+    assert changed == 1
+    assert "return x" not in stripped.cells[2].source
+    assert "raise NotImplementedError()" in stripped.cells[2].source
+    assert all(c.get("outputs", []) == [] for c in stripped.cells if c.cell_type == "code")
+    assert all(c.get("execution_count") is None for c in stripped.cells if c.cell_type == "code")
+    for a, b in zip(nb.cells, stripped.cells):
+        assert a.metadata["nbgrader"] == b.metadata["nbgrader"] if "nbgrader" in a.metadata else True
+        assert a.metadata.get("mmn") == b.metadata.get("mmn")
+        assert a.get("id") == b.get("id")
+    nbformat.validate(stripped)
+    again, changed_again = X.strip_notebook(stripped)           # idempotent
+    assert changed_again == 0 and again == stripped
+    assert X.list_exercises(stripped) == X.list_exercises(nb)
+
+
+def test_strip_cli_writes_copies_and_refuses_the_source_folder(tmp_path, capsys):
+    src = tmp_path / "nbs"
+    src.mkdir()
+    nb = nbformat.v4.new_notebook()
+    nb.cells = _exercise_cells("ex-a", "def my_f():\n    ### BEGIN SOLUTION\n    return 1\n    ### END SOLUTION", "pass")
+    nbformat.write(nb, src / "01_a.ipynb")
+    plain = nbformat.v4.new_notebook()
+    plain.cells = [_code("x = 1")]
+    plain.cells[0].outputs = [nbformat.v4.new_output("stream", text="kept\n")]
+    nbformat.write(plain, src / "00_b.ipynb")
+    assert X.main(["strip", str(src), "--out", str(tmp_path / "student")]) == 0
+    out = capsys.readouterr().out
+    assert "01_a.ipynb" in out and "no exercises: copied unchanged" in out
+    s = nbformat.read(tmp_path / "student" / "01_a.ipynb", as_version=4)
+    assert "return 1" not in s.cells[1].source
+    assert nbformat.read(tmp_path / "student" / "00_b.ipynb", as_version=4) == nbformat.read(src / "00_b.ipynb", as_version=4)
+    with pytest.raises(ConfigError, match="overwrite"):
+        X.strip([src], src)
+
+
+# ======================================================================= the notebooks
+def _strip_magics(src: str) -> str:
+    return "\n".join("" if ln.lstrip().startswith(("%", "!")) else ln for ln in src.splitlines())
+
+
+def _top_level_bindings(src: str) -> set[str]:
+    out = set()
+    for node in ast.parse(_strip_magics(src)).body:
+        if isinstance(node, (ast.FunctionDef, ast.ClassDef)):
+            out.add(node.name)
+        elif isinstance(node, (ast.Import, ast.ImportFrom)):
+            out.update((a.asname or a.name).split(".")[0] for a in node.names)
+        else:
+            out.update(n.id for n in ast.walk(node) if isinstance(n, ast.Name) and isinstance(n.ctx, ast.Store))
+    return out
+
+
+def _names(src: str, ctx) -> set[str]:
+    tree = ast.parse(_strip_magics(src))
+    names = {n.id for n in ast.walk(tree) if isinstance(n, ast.Name) and isinstance(n.ctx, ctx)}
+    if ctx is ast.Store:
+        for n in ast.walk(tree):
+            if isinstance(n, (ast.Import, ast.ImportFrom)):
+                names.update((a.asname or a.name).split(".")[0] for a in n.names)
+            elif isinstance(n, (ast.FunctionDef, ast.ClassDef)):
+                names.add(n.name)
+    return names
+
+
+def test_some_notebooks_have_exercises():
+    assert len(WITH_EXERCISES) >= 3
+
+
+@pytest.mark.parametrize("path", NOTEBOOK_PATHS, ids=lambda p: p.stem)
+def test_markers_only_in_solution_cells(path):
+    """nbgrader refuses a solution region outside a solution cell, and treats any line containing
+    the words BEGIN/END SOLUTION as a marker, prose included."""
+    nb = nbformat.read(path, as_version=4)
+    for i, cell in enumerate(nb.cells):
+        src = cell.source
+        if X.BEGIN_DELIMITER in src or X.END_DELIMITER in src or X.BEGIN_HIDDEN in src:
+            assert cell.metadata.get("nbgrader", {}).get("solution"), f"cell {i} has markers"
+    X.strip_notebook(nb, path)          # balanced everywhere
+
+
+@pytest.mark.parametrize("path", WITH_EXERCISES, ids=lambda p: p.stem)
+def test_exercise_cells_follow_nbgrader_conventions(path):
+    nb = nbformat.read(path, as_version=4)
+    nbformat.validate(nb)
+    grade_ids = [c.metadata["nbgrader"]["grade_id"] for c in nb.cells if "nbgrader" in c.get("metadata", {})]
+    assert len(grade_ids) == len(set(grade_ids)), "nbgrader grade_ids must be unique in a notebook"
+    exercises = X.list_exercises(nb)
+    assert 1 <= len(exercises) <= 3
+    for e in exercises:
+        assert e["prompt"] is not None and e["solution"] is not None and e["check"] is not None, e
+        assert e["prompt"] < e["solution"] < e["check"], "prompt, solution, check in this order"
+        for role in X.ROLES:
+            md = nb.cells[e[role]].metadata["nbgrader"]
+            assert md["schema_version"] == 3 and re.fullmatch(r"[A-Za-z0-9_\-]+", md["grade_id"])
+            assert md["solution"] == (role == "solution") and md["grade"] == (role == "check")
+            assert md["locked"] == (role != "solution")
+        assert nb.cells[e["check"]].metadata["nbgrader"]["points"] > 0
+        sol = nb.cells[e["solution"]].source
+        assert sol.count(X.BEGIN_SOLUTION) == 1 and sol.count(X.END_SOLUTION) == 1
+        # a solution cell only imports and defines functions: skipping it changes nothing else
+        for node in ast.parse(sol).body:
+            assert isinstance(node, (ast.Import, ast.ImportFrom, ast.FunctionDef)), ast.dump(node)[:80]
+        fn = [n.name for n in ast.parse(sol).body if isinstance(n, ast.FunctionDef)]
+        assert len(fn) == 1 and fn[0].startswith("my_")
+        assert re.search(rf"mmn\.exercises\.check_\w+\({fn[0]}\)", nb.cells[e["check"]].source)
+
+
+@pytest.mark.parametrize("path", WITH_EXERCISES, ids=lambda p: p.stem)
+def test_other_cells_never_depend_on_exercise_cells(path):
+    """What an exercise cell binds is either unused by the rest of the notebook or bound there too,
+    so a student who skips (or breaks) an exercise still runs every other cell."""
+    nb = nbformat.read(path, as_version=4)
+    ex_cells = {i for e in X.list_exercises(nb) for i in (e["prompt"], e["solution"], e["check"])}
+    code = [(i, c.source) for i, c in enumerate(nb.cells) if c.cell_type == "code"]
+    bound_by_exercises = set().union(*(_top_level_bindings(s) for i, s in code if i in ex_cells))
+    others = [s for i, s in code if i not in ex_cells]
+    read_elsewhere = set().union(*(_names(s, ast.Load) for s in others))
+    bound_elsewhere = set().union(*(_names(s, ast.Store) for s in others))
+    leaking = (bound_by_exercises & read_elsewhere) - bound_elsewhere
+    assert not leaking, f"cells outside the exercises read {sorted(leaking)}, which only exercise cells define"
+    assert not any(n.startswith("my_") for n in bound_by_exercises & read_elsewhere)
+
+
+@pytest.mark.parametrize("path", WITH_EXERCISES, ids=lambda p: p.stem)
+def test_committed_solutions_pass_their_checks(path, capsys):
+    """Each committed solution, run on its own (no kernel), passes its checker."""
+    nb = nbformat.read(path, as_version=4)
+    for e in X.list_exercises(nb):
+        ns: dict = {}
+        exec(nb.cells[e["solution"]].source, ns)
+        exec(nb.cells[e["check"]].source, ns)
+        assert "✓ passed" in capsys.readouterr().out
+        stripped, _ = X.replace_solution_regions(nb.cells[e["solution"]].source)
+        ns = {}
+        exec(stripped, ns)
+        with pytest.raises(X.NotAttempted, match="NotImplementedError"):
+            exec(nb.cells[e["check"]].source, ns)
+
+
+def _all_exercise_cells(paths, stripped: bool):
+    nb = nbformat.v4.new_notebook()
+    nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
+    for p in paths:
+        src = nbformat.read(p, as_version=4)
+        if stripped:
+            src, _ = X.strip_notebook(src, p)
+        for e in X.list_exercises(src):
+            nb.cells.extend(src.cells[e[r]] for r in X.ROLES)
+    return nb
+
+
+def test_stripped_exercises_fail_their_checks_in_a_kernel(tmp_path):
+    """One kernel runs every notebook's stripped exercise cells: each check reports 'not attempted',
+    no solution cell raises (stripped functions are still defined); with the solutions all pass."""
+    stripped = X.execute_notebook(_all_exercise_cells(WITH_EXERCISES, True), tmp_path, timeout=300)
+    rep = X.grade_executed(stripped, "stripped")
+    assert rep.exercises and not rep.other_errors
+    for e in rep.exercises:
+        assert e.status == "not attempted", (e.id, e.status, e.message)
+        assert "NotImplementedError" in e.message
+    solved = X.execute_notebook(_all_exercise_cells(WITH_EXERCISES, False), tmp_path, timeout=300)
+    rep = X.grade_executed(solved, "solved")
+    assert rep.ok, rep.format()
+    assert len(rep.exercises) == sum(len(X.list_exercises(nbformat.read(p, as_version=4))) for p in WITH_EXERCISES)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("path", [p for p in WITH_EXERCISES if FULL_RUN == "all" or p.stem == FULL_RUN],
+                         ids=lambda p: p.stem)
+def test_stripped_notebook_runs_except_its_exercises(path, tmp_path):
+    """A whole stripped notebook, executed once (tiny preset, errors recorded per cell): exactly its
+    check cells fail, with NotImplementedError; every other cell runs."""
+    X.strip([path], tmp_path)
+    rep = X.check_notebook(tmp_path / path.name, timeout=600)
+    assert rep.other_errors == [], rep.format()
+    assert [e.status for e in rep.exercises] == ["not attempted"] * len(X.list_exercises(nbformat.read(path, as_version=4)))
+
+
+def test_check_cli_reports_each_exercise(tmp_path, capsys):
+    nb = nbformat.v4.new_notebook()
+    nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
+    se3 = ("import numpy as np\nfrom mmn.geometry import rotation_from_rpy\n\n\ndef my_se3_from_xyzrpy(v):\n"
+           "    ### BEGIN SOLUTION\n    T = np.eye(4)\n    T[:3, :3] = rotation_from_rpy(np.asarray(v[3:])){}\n"
+           "    T[:3, 3] = v[:3]\n    return T\n    ### END SOLUTION")
+    check = "import mmn.exercises\nmmn.exercises.check_se3_from_xyzrpy(my_se3_from_xyzrpy)"
+    nb.cells = ([_code("import os\nprint(os.environ.get('MMN_PRESET'))")]
+                + _exercise_cells("ex-good", se3.format(""), check, "good")
+                + _exercise_cells("ex-wrong", se3.format(".T").replace("my_se3", "my_se3b"), check.replace("my_se3", "my_se3b"), "wrong")
+                + _exercise_cells("ex-todo", X.replace_solution_regions(se3.format(""))[0].replace("my_se3", "my_se3c"),
+                                  check.replace("my_se3", "my_se3c"), "todo")
+                + [_code("after = 1 + 1")])
+    path = tmp_path / "nb.ipynb"
+    nbformat.write(nb, path)
+    rc = X.main(["check", str(path), "--timeout", "120", "--json", str(tmp_path / "r.json"),
+                 "--output", str(tmp_path / "done.ipynb")])
+    out = capsys.readouterr().out
+    assert rc == 1
+    report = json.loads((tmp_path / "r.json").read_text())[0]
+    status = {e["id"]: e["status"] for e in report["exercises"]}
+    assert status == {"ex-good": "passed", "ex-wrong": "failed", "ex-todo": "not attempted"}
+    wrong = next(e for e in report["exercises"] if e["id"] == "ex-wrong")["message"]
+    assert "expected" in wrong and "got" in wrong and "transpose" in wrong
+    assert report["other_errors"] == [] and "every other cell ran" in out
+    done = nbformat.read(tmp_path / "done.ipynb", as_version=4)
+    assert done.cells[-1].execution_count is not None              # ran after the failures
+    # only the good exercise: exit code 0
+    nb.cells = nb.cells[:4]
+    nbformat.write(nb, path)
+    assert X.main(["check", str(path), "--preset", "tiny"]) == 0
+    assert "1 of 1 exercises passed" in capsys.readouterr().out
+
+
+# ============================================================================ the checkers
+def _fails(checker, fn, *fragments):
+    with pytest.raises(X.ExerciseFailed) as info:
+        checker(fn)
+    msg = str(info.value)
+    for f in fragments:
+        assert f in msg, msg
+    return msg
+
+
+def test_checkers_name_input_expected_and_got():
+    msg = _fails(X.check_se3_from_xyzrpy, lambda v: np.eye(4), "expected", "got", "input", "case")
+    assert "mmn.geometry.se3_from_xyzrpy" in msg
+
+
+def test_checker_reports_not_attempted_errors_and_wrong_types():
+    def todo(*a, **k):
+        raise NotImplementedError()
+
+    def broken(v):
+        return undefined_name  # noqa: F821
+
+    with pytest.raises(X.NotAttempted):
+        X.check_recall_at_k(todo)
+    _fails(X.check_se3_from_xyzrpy, broken, "NameError", "input")
+    _fails(X.check_pose_errors, lambda a, b: 1.0, "tuple")
+    _fails(X.check_se3_from_xyzrpy, lambda v: np.eye(3), "shape")
+    assert issubclass(X.ExerciseFailed, AssertionError)
+
+
+def test_se3_checker(capsys):
+    X.check_se3_from_xyzrpy(lambda v: geometry.se3_from_xyzrpy(v))
+    assert "✓ passed" in capsys.readouterr().out
+
+    def wrong_order(v):
+        Rx, Ry, Rz = (geometry.rotation_from_rpy(a) for a in ([v[3], 0, 0], [0, v[4], 0], [0, 0, v[5]]))
+        return geometry.make_se3(Rx @ Ry @ Rz, v[:3])
+    _fails(X.check_se3_from_xyzrpy, wrong_order, "Rz(yaw) @ Ry(pitch) @ Rx(roll)")
+    _fails(X.check_se3_from_xyzrpy, lambda v: geometry.make_se3(geometry.rotation_from_rpy(v[3:]), [0, 0, 0]),
+           "translation only", "last column")
+
+
+def test_project_checker(capsys):
+    from mmn.robotcar import CameraModel
+
+    def right(p, K, size):
+        return CameraModel("m", K[0, 0], K[1, 1], K[0, 2], K[1, 2]).project(p, size)
+    X.check_project_points(right)
+    assert "✓ passed" in capsys.readouterr().out
+
+    def image_frame_confusion(p, K, size):
+        uv, depth, vis = right(p, K, size)
+        uv = np.stack([K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2], K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]], 1)
+        return uv, depth, vis
+    _fails(X.check_project_points, image_frame_confusion, "CAMERA frame")
+
+    def strict_border(p, K, size):
+        uv, depth, vis = right(p, K, size)
+        return uv, depth, vis & (uv[:, 0] < size[1] - 0.5)
+    _fails(X.check_project_points, strict_border, "visible", "image border")
+
+
+def test_submap_checker(capsys):
+    from mmn.lidar_map import cut_submaps
+    from mmn.robotcar import InsTable
+
+    def right(xyz, length, min_last):
+        ts = np.arange(len(xyz), dtype=np.int64) * 1000
+        ids = np.full(len(xyz), -1)
+        for k, (a, b, _) in enumerate(cut_submaps(InsTable(None, ts, np.c_[xyz, np.zeros_like(xyz)]),
+                                                  0, int(ts[-1]), length, min_last)):
+            ids[(ts >= a) & (ts < b)] = k
+        return ids
+    X.check_submap_ids(right)
+    assert "✓ passed" in capsys.readouterr().out
+
+    def keep_tail(xyz, length, min_last):
+        return np.floor(np.r_[0, np.cumsum(np.linalg.norm(np.diff(xyz, axis=0), axis=1))] / length)
+    _fails(X.check_submap_ids, keep_tail, "min_last_m")
+
+    def crow_flies(xyz, length, min_last):
+        return np.floor(np.linalg.norm(xyz - xyz[0], axis=1) / length)
+    _fails(X.check_submap_ids, crow_flies, "expected")
+
+
+def test_iss_reference_matches_open3d():
+    """The checkers' ISS reference gives open3d's keypoints, up to exact ties of l3 between
+    neighbours (identical neighbourhoods), which open3d breaks by rounding."""
+    from scipy.spatial import cKDTree
+
+    from mmn.keypoints import IssConfig, iss_keypoints
+
+    for seed, r_sal, r_nm in ((0, 0.5, 0.3), (2, 1.0, 0.5)):
+        pts = X._test_cloud(seed, 600)
+        l3 = X.iss_third_eigenvalues(pts, r_sal)
+        mine = X.iss_non_max(pts, l3, r_nm)
+        kp = iss_keypoints(pts, IssConfig(salient_radius=r_sal, non_max_radius=r_nm))
+        theirs = np.zeros(len(pts), bool)
+        theirs[kp.index] = True
+        assert theirs.sum() >= 10
+        nbrs = cKDTree(pts).query_ball_point(pts, r_nm)
+        for i in np.flatnonzero(mine != theirs):
+            others = [j for j in nbrs[i] if j != i]
+            assert mine[i] and np.isclose(l3[others], l3[i], rtol=1e-9, atol=0).any(), i
+
+
+def test_iss_checkers(capsys):
+    X.check_iss_saliency(lambda p, r, g21, g32, mn: X.iss_third_eigenvalues(p, r, g21, g32, mn))
+    X.check_iss_non_max(lambda p, l3, r, mn: X.iss_non_max(p, l3, r, mn))
+    assert capsys.readouterr().out.count("✓ passed") == 2
+
+    def scatter(p, r, g21, g32, mn):
+        from scipy.spatial import cKDTree
+
+        n = np.asarray(cKDTree(p).query_ball_point(p, r, return_length=True))
+        return X.iss_third_eigenvalues(p, r, g21, g32, mn) * n
+    _fails(X.check_iss_saliency, scatter, "divide it by the number of neighbours")
+    _fails(X.check_iss_non_max, lambda p, l3, r, mn: X.iss_non_max(p, np.where(l3 > 0, l3, 1e-12), r, mn) | (l3 <= 0),
+           "not salient")
+
+
+def test_mining_checkers(capsys):
+    def right(proj, sift, radius, min_views):
+        F, M = proj.shape[:2]
+        match = np.full((F, M), -1)
+        for f in range(F):
+            ok = np.isfinite(proj[f, :, 0])
+            match[f, ok] = mining.nearest_within(proj[f, ok], sift[f], radius)[0]
+        return match, (match >= 0).sum(0) >= min_views
+    X.check_match_tracks(right)
+    X.check_greedy_suppression(lambda p, pr, r: mining.greedy_suppression(p, pr, r))
+    assert capsys.readouterr().out.count("✓ passed") == 2
+
+    def no_radius(proj, sift, radius, min_views):
+        return right(proj, sift, 1e9, min_views)
+    _fails(X.check_match_tracks, no_radius, "within radius_px")
+
+    def local_maxima(p, pr, r):
+        d = np.linalg.norm(p[:, None] - p[None], axis=2)
+        np.fill_diagonal(d, np.inf)
+        return np.array([all(pr[i] >= pr[j] for j in np.flatnonzero(d[i] <= r)) for i in range(len(p))])
+    _fails(X.check_greedy_suppression, local_maxima, "sequential")
+
+
+def test_loss_checker(capsys):
+    X.check_soft_margin_triplet_loss(lambda p, a, b, alpha=5.0: network.triplet_loss(p, a, b, alpha)[0])
+    assert "✓ passed" in capsys.readouterr().out
+
+    def squared(p, a, b, alpha=5.0):
+        return torch.nn.functional.softplus(alpha * (((p - a) ** 2).sum(1) - ((p - b) ** 2).sum(1))).mean()
+
+    def naive(p, a, b, alpha=5.0):
+        d = torch.linalg.norm(p - a, dim=1) - torch.linalg.norm(p - b, dim=1)
+        return torch.log(1 + torch.exp(alpha * d)).mean()
+
+    def summed(p, a, b, alpha=5.0):
+        return network.soft_margin_triplet_loss(network.euclidean_distance(p, a), network.euclidean_distance(p, b), alpha) * len(p)
+
+    def detached(p, a, b, alpha=5.0):
+        return torch.tensor(float(network.triplet_loss(p, a, b, alpha)[0]))
+    _fails(X.check_soft_margin_triplet_loss, squared, "not its square")
+    _fails(X.check_soft_margin_triplet_loss, naive, "softplus")
+    _fails(X.check_soft_margin_triplet_loss, summed, "mean")
+    _fails(X.check_soft_margin_triplet_loss, detached, "gradient")
+
+
+def test_recall_checker(capsys):
+    X.check_recall_at_k(lambda q, d, t, ks: retrieval.recall_at_k(q, d, t, ks))
+    assert "✓ passed" in capsys.readouterr().out
+
+    def farthest(q, d, t, ks):
+        order = np.argsort(-retrieval.pairwise_sq_distances(q, d), axis=1)
+        return {k: float(np.mean([t[i] in order[i, :k] for i in range(len(t))])) for k in ks}
+
+    def counts(q, d, t, ks):
+        return {k: v * len(q) for k, v in retrieval.recall_at_k(q, d, t, ks).items()}
+    _fails(X.check_recall_at_k, farthest, "FARTHEST")
+    _fails(X.check_recall_at_k, counts, "share")
+    _fails(X.check_recall_at_k, lambda q, d, t, ks: [0.5] * len(ks), "dict")
+
+
+def test_pose_error_checker(capsys):
+    X.check_pose_errors(lambda a, b: (localize.translation_error(a, b), localize.rotation_error_deg(a, b)))
+    assert "✓ passed" in capsys.readouterr().out
+
+    def unclipped(a, b):
+        return (localize.translation_error(a, b),
+                np.degrees(np.arccos((np.trace(a[:3, :3].T @ b[:3, :3]) - 1) / 2)))
+
+    def radians(a, b):
+        return localize.translation_error(a, b), np.radians(localize.rotation_error_deg(a, b))
+    msg = _fails(X.check_pose_errors, unclipped, "expected")
+    assert "clip" in msg or "arccos" in msg
+    _fails(X.check_pose_errors, radians, "degrees")
+
+
+def test_precision_by_class_checker(capsys):
+    X.check_precision_by_class(X.precision_by_class)
+    assert "✓ passed" in capsys.readouterr().out
+
+    def over_all(ids, ok):
+        from mmn.classes import NAMES, UNKNOWN
+
+        return {("unknown" if c == UNKNOWN else NAMES[c]): float(np.mean((ids == c) & ok)) for c in np.unique(ids)}
+    _fails(X.check_precision_by_class, over_all, "OF THAT CLASS")
+    _fails(X.check_precision_by_class, lambda ids, ok: {int(c): 1.0 for c in np.unique(ids)}, "classes present")
+
+
+def test_every_checker_is_listed():
+    assert all(callable(c) and c.__name__ == f"check_{k}" for k, c in X.CHECKERS.items())
+    assert len(X.CHECKERS) == 11
