@@ -68,7 +68,8 @@ import numpy as np
 
 from . import classes, mining
 from .errors import ConfigError, DataFormatError, MissingFileError, MMNWarning
-from .utils import atomic_path, derive_seed, progress, read_json, rng, write_json_atomic, write_text_atomic
+from .utils import (atomic_path, derive_seed, progress, read_json, rng, temporary_environ, write_json_atomic,
+                    write_text_atomic)
 
 FORMAT = "mmn-dataset/1"
 _BUILDING = "building.json"
@@ -279,19 +280,11 @@ def build_dataset(world_dir: str | os.PathLike, out: str | os.PathLike | None = 
     disable = True if show_progress is False else None
     maps_dir = world.path / "maps"
     t_maps = time.perf_counter()
-    saved = os.environ.get("MMN_PROGRESS")
-    if show_progress is False:
-        os.environ["MMN_PROGRESS"] = "0"          # the map builder's bars follow the environment
-    try:
+    # the map builder's bars follow the environment
+    with temporary_environ({"MMN_PROGRESS": "0"} if show_progress is False else None):
         for run in world.runs:
             if not (maps_dir / run / "index.json").exists():
                 build_map(world.path / run, maps_dir / run)
-    finally:
-        if show_progress is False:
-            if saved is None:
-                os.environ.pop("MMN_PROGRESS", None)
-            else:
-                os.environ["MMN_PROGRESS"] = saved
     t_maps = time.perf_counter() - t_maps
     lmaps = {run: load_map(maps_dir / run) for run in world.runs}
     splits = assign_splits({r: len(m) for r, m in lmaps.items()}, world.test_run)
@@ -331,19 +324,11 @@ def build_dataset(world_dir: str | os.PathLike, out: str | os.PathLike | None = 
         import multiprocessing as mp
 
         env = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-        saved = {k: os.environ.get(k) for k in env}
-        os.environ.update(env)
-        try:
-            with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-                futures = [pool.submit(_mine_task, t) for t in tasks]
-                for fut in cf.as_completed(futures):
-                    finished(fut.result())
-        finally:
-            for k, v in saved.items():
-                if v is None:
-                    os.environ.pop(k, None)
-                else:
-                    os.environ[k] = v
+        with temporary_environ(env), \
+                cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+            futures = [pool.submit(_mine_task, t) for t in tasks]
+            for fut in cf.as_completed(futures):
+                finished(fut.result())
     t_mine = time.perf_counter() - t_mine
     bar.close()
 

@@ -62,7 +62,7 @@ from .robotcar import (CameraModel, G_CAMERA_IMAGE, RobotCarRun, Rig, SDK_EXTRIN
                        write_camera_model, write_extrinsics, write_ins, write_raw_image,
                        write_timestamps)
 from .utils import (atomic_path, data_root, derive_seed, import_open3d, progress, read_json, rng,
-                    write_json_atomic)
+                    temporary_environ, write_json_atomic)
 
 FORMAT = "mmn-world/1"
 CAMERAS = ("mono_left", "mono_right")
@@ -1531,26 +1531,17 @@ def generate_world(out, preset: str = "small", seed: int = 0, runs: int | None =
 
         env = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
                "MMN_THREADS": "1"}                       # one core per worker process
-        saved = {k: os.environ.get(k) for k in env}
-        os.environ.update(env)
-        try:
-            with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
-                                        initializer=_worker_init,
-                                        initargs=(config.to_dict(), seed, str(out), 1)) as pool:
-                futures = []
-                for p in pending:        # the workers render traversal k while k + 1 is prepared
-                    futures += [pool.submit(_run_task, t) for t in prepare(p)]
-                    for fut in [f for f in futures if f.done()]:
-                        futures.remove(fut)
-                        finished(fut.result())
-                for fut in cf.as_completed(futures):
+        with temporary_environ(env), cf.ProcessPoolExecutor(
+                workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
+                initargs=(config.to_dict(), seed, str(out), 1)) as pool:
+            futures = []
+            for p in pending:            # the workers render traversal k while k + 1 is prepared
+                futures += [pool.submit(_run_task, t) for t in prepare(p)]
+                for fut in [f for f in futures if f.done()]:
+                    futures.remove(fut)
                     finished(fut.result())
-        finally:
-            for k, v in saved.items():
-                if v is None:
-                    os.environ.pop(k, None)
-                else:
-                    os.environ[k] = v
+            for fut in cf.as_completed(futures):
+                finished(fut.result())
     bar_units.close()
     bar_runs.close()
 
