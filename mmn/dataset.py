@@ -233,12 +233,16 @@ def _unit_done(unit: Path, digest: str, test: bool) -> dict | None:
     return stats
 
 
-def default_output(world_dir: str | os.PathLike, conf: str = "paper", occlusion: bool | None = None) -> Path:
-    """``WORLD/dataset`` for the default mining, ``WORLD/dataset-<conf>[-<occlusion>]`` otherwise."""
+def default_output(world_dir: str | os.PathLike, conf: str = "paper", occlusion: bool | None = None,
+                   suppression_3d_m="default") -> Path:
+    """``WORLD/dataset`` for the default mining, ``WORLD/dataset-<conf>[-<occlusion>][-s3d<m>]``
+    otherwise (every non-default choice of the CLI gets its own folder)."""
     name = "dataset" if conf == "paper" else f"dataset-{conf}"
-    default_occ = mining.CONFS[conf].occlusion if conf in mining.CONFS else True
-    if occlusion is not None and occlusion != default_occ:
+    base = mining.CONFS.get(conf, mining.MiningConfig())
+    if occlusion is not None and occlusion != base.occlusion:
         name += "-occlusion" if occlusion else "-no-occlusion"
+    if suppression_3d_m != "default" and suppression_3d_m != base.suppression_3d_m:
+        name += "-s3d-off" if suppression_3d_m is None else f"-s3d{suppression_3d_m:g}m"
     return Path(world_dir) / name
 
 
@@ -257,7 +261,8 @@ def build_dataset(world_dir: str | os.PathLike, out: str | os.PathLike | None = 
     t_start = time.perf_counter()
     world = World(world_dir)
     cfg = config or mining.get_config(conf, **overrides)
-    out = Path(out) if out is not None else default_output(world.path, conf, overrides.get("occlusion"))
+    out = Path(out) if out is not None else default_output(world.path, conf, overrides.get("occlusion"),
+                                                           overrides.get("suppression_3d_m", "default"))
     digest = cfg.digest()
     if out.exists() and overwrite:
         if not ((out / "dataset.json").exists() or (out / _BUILDING).exists()):
@@ -519,7 +524,8 @@ def ensure_dataset(world, conf: str = "paper", out=None, workers: int = 2, **ove
     resumed if unfinished, rebuilt (with a warning) if it was mined with other settings. A dataset
     is derived data: calling this again is cheap."""
     world_dir = Path(getattr(world, "path", world))
-    root = Path(out) if out is not None else default_output(world_dir, conf, overrides.get("occlusion"))
+    root = Path(out) if out is not None else default_output(world_dir, conf, overrides.get("occlusion"),
+                                                          overrides.get("suppression_3d_m", "default"))
     cfg = mining.get_config(conf, **overrides)
     overwrite = False
     if (root / _BUILDING).exists():
@@ -1160,6 +1166,9 @@ def main(argv=None, prog=None) -> int:
     occ.add_argument("--occlusion", dest="occlusion", action="store_true",
                      help="mine with the occlusion test (default of the paper conf)")
     p.add_argument("--seed", type=int, default=None, help="seed of the volume subsampling (0)")
+    p.add_argument("--suppression-3d", type=float, default=None, metavar="M",
+                   help="3D keypoint suppression radius in metres (paper 4; 0 = off, as in some of "
+                        "the authors' later runs: ~5x more training volumes)")
     p.add_argument("--overwrite", action="store_true", help="delete an existing dataset in --out first")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     a = p.parse_args(argv)
@@ -1168,6 +1177,10 @@ def main(argv=None, prog=None) -> int:
         overrides["occlusion"] = a.occlusion
     if a.seed is not None:
         overrides["seed"] = a.seed
+    if a.suppression_3d is not None:
+        if a.suppression_3d < 0:
+            p.error("--suppression-3d must be >= 0")
+        overrides["suppression_3d_m"] = a.suppression_3d or None
     res = build_dataset(a.world, a.out, conf=a.conf, workers=a.workers, overwrite=a.overwrite,
                         show_progress=False if a.no_progress else None, **overrides)
     print(res.table())

@@ -127,10 +127,17 @@ def repeatability(kp_a: np.ndarray, kp_b: np.ndarray, tolerance_m: float) -> flo
 # ==================================================================================== SIFT (2D)
 @dataclass(frozen=True)
 class SiftConfig:
-    """OpenCV SIFT settings (OpenCV's defaults, which are Lowe's)."""
+    """OpenCV SIFT settings: OpenCV's defaults (Lowe's) except the contrast threshold.
+
+    The authors ran VLFeat's SIFT with its defaults, whose peak threshold is 0 (no contrast filter);
+    OpenCV's 0.04 keeps about 40 % as many keypoints. 0.005 is close to VLFeat's behaviour while still
+    dropping extrema of pure sensor noise; on the small world it gives 30 % more mined pairs at the
+    same mining precision and lifts the share of query images with >= 4 ground-truth pairs from 71 %
+    to 91 % (measured: ``contrast_threshold`` 0.04 / 0.02 / 0.01 / 0.005 on one traversal).
+    """
 
     n_octave_layers: int = 3
-    contrast_threshold: float = 0.04
+    contrast_threshold: float = 0.005
     edge_threshold: float = 10.0
     sigma: float = 1.6
     max_keypoints: int = 0          # 0: all

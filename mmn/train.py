@@ -99,6 +99,7 @@ class TrainConfig:
     resume: bool = False
     overwrite: bool = False               # start afresh even if ``out`` already holds a run
     max_steps: int | None = None          # stop after this many optimiser steps in total
+    epoch_size: int | None = None         # triplets per epoch, a fresh seeded subset each epoch (None: all)
     hard_negatives: bool = False          # in-batch hardest negatives (beyond the paper)
     exclude_false_negatives: bool = False  # passed to the dataset's negative sampler
     vgg_weights: str | None = None        # a torchvision-format VGG16 state dict
@@ -124,6 +125,8 @@ class TrainConfig:
                               f"(got {cfg.epochs}, {cfg.batch_size}, {cfg.lr})")
         if cfg.max_steps is not None and cfg.max_steps < 0:
             raise ConfigError(f"max_steps must be >= 0, got {cfg.max_steps}")
+        if cfg.epoch_size is not None and cfg.epoch_size < 1:
+            raise ConfigError(f"epoch_size must be >= 1, got {cfg.epoch_size}")
         return cfg
 
     def model_config(self) -> ModelConfig:
@@ -522,18 +525,20 @@ def setup_distributed(device: str = "auto") -> Dist:
 
 class ResumableDistributedSampler(DistributedSampler):
     """``DistributedSampler`` (order from (seed, epoch), padded to equal shares) that can start part-way
-    into an epoch, for a bitwise resume."""
+    into an epoch, for a bitwise resume. ``per_replica`` keeps only the first that many indices of each
+    replica's share: with a large dataset an epoch is then a fresh random subset (``--epoch-size``)."""
 
-    def __init__(self, dataset, num_replicas, rank, seed, start: int = 0):
+    def __init__(self, dataset, num_replicas, rank, seed, start: int = 0, per_replica: int | None = None):
         super().__init__(dataset, num_replicas=num_replicas, rank=rank, shuffle=True, seed=seed, drop_last=False)
         self.start = int(start)
+        self.per_replica = self.num_samples if per_replica is None else min(int(per_replica), self.num_samples)
 
     def __iter__(self):
-        indices = list(super().__iter__())
+        indices = list(super().__iter__())[:self.per_replica]
         return iter(indices[self.start:])
 
     def __len__(self) -> int:
-        return max(0, self.num_samples - self.start)
+        return max(0, self.per_replica - self.start)
 
 
 def parameter_hash(model: torch.nn.Module) -> str:
@@ -1034,7 +1039,10 @@ def _train(cfg: TrainConfig, run_dir: Path, ddp: Dist, dataset, val_set, command
 
     last_path = run_dir / "last.pt"
     best_path = run_dir / "best.pt"
-    n_batches = math.ceil(math.ceil(len(dataset) / ddp.world_size) / cfg.batch_size)
+    per_replica = math.ceil(len(dataset) / ddp.world_size)
+    if cfg.epoch_size is not None:
+        per_replica = min(per_replica, math.ceil(cfg.epoch_size / ddp.world_size))
+    n_batches = math.ceil(per_replica / cfg.batch_size)
     wait_total = step_total = 0.0
     steps_here = triplets_here = 0
     stop = cfg.max_steps is not None and global_step >= cfg.max_steps
@@ -1048,7 +1056,7 @@ def _train(cfg: TrainConfig, run_dir: Path, ddp: Dist, dataset, val_set, command
         if hasattr(dataset, "set_epoch"):
             dataset.set_epoch(epoch)
         sampler = ResumableDistributedSampler(dataset, ddp.world_size, ddp.rank, cfg.seed,
-                                              start=first_batch * cfg.batch_size)
+                                              start=first_batch * cfg.batch_size, per_replica=per_replica)
         sampler.set_epoch(epoch)
         loader = DataLoader(dataset, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.num_workers,
                             pin_memory=ddp.device.type == "cuda",
@@ -1227,6 +1235,9 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue the run in --out from last.pt")
     p.add_argument("--overwrite", action="store_true", help="start afresh even if --out holds a run")
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps in total")
+    p.add_argument("--epoch-size", type=int, default=None,
+                   help="triplets per epoch: a fresh seeded subset of the training pairs each epoch, so that "
+                        "a large dataset is still validated and checkpointed often (default: all pairs)")
     p.add_argument("--hard-negatives", action="store_true", help="in-batch hardest negatives (beyond the paper)")
     p.add_argument("--exclude-false-negatives", action="store_true",
                    help="ask the dataset not to draw negatives that may show the same place")

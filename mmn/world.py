@@ -258,13 +258,15 @@ def _conditions_for(base: tuple, runs: int) -> tuple:
 # The presets. Resolution, camera rate and traversal count of tiny and small were chosen by measuring
 # generation and mining on the 2-core target machine (benchmarks/bench_world.py, bench_mining.py; the
 # machine was shared with other jobs, so wall times there were longer than on an idle machine):
-#   tiny  3 x 300 m, 256^2 at 2.5 Hz, 593 images: 58 CPU s in the workers + 4 s in the main
-#         process -> about 35 s on 2 idle cores; mining 30 s; 561 training pairs (>= 500).
-#   small 5 x 1 km, 320^2 at 4 Hz, 5486 images: ~0.15 CPU s per image -> about 7-8 min on 2 idle
-#         cores (17 min measured at load 8-14); mining 2.5 min; 6,804 training pairs (11,196 in all
-#         splits; below the 10,000 the mining issue asks for). 4 x 1 km at 3 Hz gave 3,826: pairs
-#         grow with the frame rate (views per track) and the traversals, and so does the time
-#         (--camera-rate and --runs).
+#   tiny  3 x 300 m, 256^2 at 2.5 Hz, 593 images: 50 CPU s in the workers + 4 s in the main
+#         process -> 30 s on 2 idle cores; mining 30 s; 693 training pairs (>= 500).
+#   small 5 x 1 km, 288^2 at 5 Hz, 6,855 images: 6 min 32 s on 2 idle cores (391 s generating,
+#         12.4 CPU min); mining 2.3 min; 12,525 training pairs (>= 10,000; mining precision 96.6 %).
+#         Alternatives measured on the idle machine with OpenCV's default SIFT contrast threshold
+#         (0.04; the kit's 0.005 adds ~30 % pairs): 320^2 at 4 Hz 6,804 pairs, 320^2 at 6 Hz
+#         10,837 pairs in 9.2 min, 288^2 at 6 Hz 11,043 pairs in 8.5 min. Pairs grow with the frame
+#         rate (views per track) and the traversals, not with the resolution; the time grows with
+#         all three (--camera-rate, --runs, --camera-size).
 #   full  8 x 5 km, 1024^2 at 8 Hz: ~1.5 s per image per core, about a day on 2 cores (use --runs,
 #         --camera-rate, --camera-size to trade scale for time).
 # A side-camera frame every ~2-3 m still shows a facade point in 5-10 frames (tiny: median 10).
@@ -281,7 +283,7 @@ PRESETS = {
     "small": WorldConfig(
         preset="small", city="small",
         conditions=("sunny_morning", "overcast", "dusk", "sunny_afternoon", "winter_cloudy"),
-        camera=CameraConfig(size=320, rate_hz=4.0, samples_per_pixel=1)),
+        camera=CameraConfig(size=288, rate_hz=5.0, samples_per_pixel=1)),
     "full": WorldConfig(
         preset="full", city="full",
         conditions=("sunny_morning", "overcast", "sunny_afternoon", "dusk", "partly_cloudy",

@@ -392,3 +392,38 @@ def test_cli_and_ensure(world, built, capsys):
     assert "pairs: train" in out and "precision" in out
     info = D.ensure_dataset(world.path, out=built.path)
     assert info.root == built.path and info.meta["counts"]["train"]["pairs"] > 0
+
+
+def _kept_keypoints(root: Path) -> list[np.ndarray]:
+    """Per mined submap of a dataset: the submap-frame positions of its kept 3D keypoints."""
+    meta = json.loads((root / "dataset.json").read_text())
+    out = []
+    for split in ("train", "val", "test"):
+        for e in meta["splits"][split]:
+            k = np.load(root / e["dir"] / "keypoints.npy")
+            out.append(k["position"])
+    return out
+
+
+def test_suppression_3d_option_and_folder_name(world, built, tmp_path, capsys):
+    """The paper keeps no two 3D keypoints of a submap within 4 m; ``--suppression-3d 0`` keeps every
+    track with enough views (more volumes, some closer than 4 m); each choice gets its own folder."""
+    from scipy.spatial.distance import pdist
+
+    assert D.default_output("W") == Path("W/dataset")
+    assert D.default_output("W", suppression_3d_m=None) == Path("W/dataset-s3d-off")
+    assert D.default_output("W", suppression_3d_m=4.0) == Path("W/dataset")
+    assert D.default_output("W", "authors-code", False) == Path("W/dataset-authors-code")
+    assert D.default_output("W", occlusion=False, suppression_3d_m=2.0) == Path("W/dataset-no-occlusion-s3d2m")
+    out = tmp_path / "dense"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", MMNWarning)
+        assert D.main([str(world.path), "--out", str(out), "--suppression-3d", "0", "--no-progress"]) == 0
+    capsys.readouterr()
+    assert D.DatasetInfo(out).config.suppression_3d_m is None
+    paper, dense = _kept_keypoints(built.path), _kept_keypoints(out)
+    assert all(len(p) < 2 or pdist(p).min() >= 4.0 for p in paper)
+    assert sum(map(len, dense)) > sum(map(len, paper))
+    assert any(len(d) > 1 and pdist(d).min() < 4.0 for d in dense)
+    with pytest.raises(SystemExit):
+        D.main([str(world.path), "--out", str(tmp_path / "bad"), "--suppression-3d", "-1"])

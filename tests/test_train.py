@@ -255,6 +255,21 @@ def test_resume_is_bitwise_equal_to_an_uninterrupted_run(base_run, tmp_path):
     assert T.parameter_hash(fourth.model) == T.parameter_hash(base_run.model)
 
 
+def test_epoch_size_draws_a_fresh_subset_each_epoch(base_run, tmp_path):
+    """--epoch-size 16 of 32 pairs at batch 8: 2 steps per epoch, each epoch validated, and the two
+    epochs see different halves of the set (the order comes from (seed, epoch))."""
+    data = _data()
+    res = _run(tmp_path / "subset", dataset=data, epoch_size=16, epochs=2)
+    assert res.steps["step"] == [1, 2, 3, 4] and [e["step"] for e in res.epochs] == [2, 4]
+    assert all("val" in e for e in res.epochs)
+    s0 = T.ResumableDistributedSampler(data, 1, 0, 0, per_replica=16)
+    s1 = T.ResumableDistributedSampler(data, 1, 0, 0, per_replica=16)
+    s1.set_epoch(1)
+    assert len(list(s0)) == len(s0) == 16 and set(s0) != set(s1)
+    with pytest.raises(ConfigError, match="epoch_size"):
+        _config(tmp_path / "bad", epoch_size=0).resolved()
+
+
 def test_overwrite_starts_afresh(base_run, tmp_path):
     out = tmp_path / "fresh"
     _run(out, max_steps=2, val_set=False)
