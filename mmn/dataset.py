@@ -33,7 +33,8 @@ validation and test measure new traversals of known places -- as the paper's tes
         test/            test split only (Sec. IV-C): queries.npy (one row per kept frame, with the
                          INS and the true T_submap_camera), query_keypoints.npy (every usable SIFT
                          keypoint of every query, no suppression), keypoints.npy + volumes.npy (every
-                         ISS keypoint with >= 100 points, no suppression), gt_pairs.npy
+                         ISS keypoint with >= 100 points, no suppression; ISS with the denser
+                         ``test_iss_non_max_radius``), gt_pairs.npy
 
 Test-query patches are *not* stored (every SIFT patch of every query image would take ~50 KB each,
 gigabytes for the tiny world): their geometry is, and :func:`load_test_queries` crops them from the

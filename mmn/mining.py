@@ -112,6 +112,10 @@ class MiningConfig:
     test_match_radius_px: float = 3.0
     test_min_views: int = 3
     test_min_patch_variance: float = 0.0    # authors: 300 (grey-level variance of the patch)
+    # the test-time database is "all ISS keypoints" of the submap (Sec. IV-C): a denser ISS non-maximum
+    # radius there (None: the training one) gives 95 % instead of 90 % of the held-out images >= 4
+    # ground-truth pairs on the small world, at 1.8x the volumes (the kit's choice; radii unpublished)
+    test_iss_non_max_radius: float | None = 0.2
     # truth (precision)
     truth_radius_px: float = 3.0
     truth_depth_tol_m: float = 0.1
@@ -127,6 +131,8 @@ class MiningConfig:
                 raise ConfigError(f"{k} must be positive, got {getattr(self, k)}")
         if self.track_priority not in ("margin", "views"):
             raise ConfigError(f"track_priority must be 'margin' or 'views', got {self.track_priority!r}")
+        if self.test_iss_non_max_radius is not None and not self.test_iss_non_max_radius > 0:
+            raise ConfigError(f"test_iss_non_max_radius must be positive or None, got {self.test_iss_non_max_radius}")
         if self.volume_points < 1 or self.patch_size < 8:
             raise ConfigError("volume_points must be >= 1 and patch_size >= 8")
 
@@ -151,6 +157,13 @@ CONFS = {
                                  max_scale=2.5, occlusion=False, test_match_radius_px=10.0,
                                  test_min_patch_variance=300.0),
 }
+
+
+def test_iss_config(cfg: MiningConfig) -> IssConfig:
+    """The ISS settings of a test submap's database (the training ones with the test NMS radius)."""
+    if cfg.test_iss_non_max_radius is None:
+        return cfg.iss
+    return dataclasses.replace(cfg.iss, non_max_radius=float(cfg.test_iss_non_max_radius))
 
 
 def get_config(name: str = "paper", **overrides) -> MiningConfig:
@@ -550,7 +563,7 @@ def mine_submap(lmap, index: int, config: MiningConfig | None = None, truth=None
 
     # ---- 3D keypoints and their volumes
     pts = sm.points.astype(np.float64)
-    kp3 = iss_keypoints(pts, cfg.iss)
+    kp3 = iss_keypoints(pts, test_iss_config(cfg) if test else cfg.iss)
     counts["iss_keypoints"] = len(kp3)
     if len(kp3) == 0:
         warnings.warn(f"{lmap.path / lmap.submaps[index]['file']}: submap {index} of {run_name} has "

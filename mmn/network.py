@@ -29,7 +29,8 @@ Loss (paper Eq. 1)
     ``soft_margin_triplet_loss(d_pos, d_neg, alpha=5)`` = mean ln(1 + exp(alpha (d_pos - d_neg))),
     computed as a softplus, with ``d`` the (non-squared) Euclidean distance between L2-normalised
     descriptors (:func:`euclidean_distance`, with a finite gradient at 0). In-batch hardest-negative
-    mining (:func:`hardest_negative_distances`) is an option beyond the paper.
+    mining (:func:`hardest_negative_distances`) and every in-batch negative (:func:`all_negative_terms`)
+    are options beyond the paper.
 
 Presets (:data:`PRESETS`): ``paper`` (the exact configuration), ``cpu`` (the students' default, chosen
 by measurement to train at >= 1,500 triplets/min on 2 CPU cores, see ``benchmarks/bench_train.py``)
@@ -642,19 +643,42 @@ def hardest_negative_distances(anchor: torch.Tensor, candidates: torch.Tensor, a
     return torch.where(torch.isfinite(hardest), hardest, fallback)
 
 
+def all_negative_terms(anchor: torch.Tensor, candidates: torch.Tensor, anchor_ids: torch.Tensor,
+                       candidate_ids: torch.Tensor, d_pos: torch.Tensor, alpha: float = 5.0):
+    """The soft-margin terms of every anchor against every in-batch volume of another 3D keypoint.
+
+    Returns ``(loss, d_neg)``: the mean of ln(1 + exp(alpha (d_pos - d_j))) over all valid (anchor,
+    candidate j) combinations, and per anchor the mean distance to its valid candidates (for logs).
+    The paper's loss with B - 1 negatives per anchor instead of one ("batch all", beyond the paper).
+    """
+    d = pairwise_distances(anchor, candidates)
+    valid = (anchor_ids.view(-1, 1) != candidate_ids.view(1, -1)).to(d.dtype)
+    terms = F.softplus(alpha * (d_pos.view(-1, 1) - d))
+    loss = (terms * valid).sum() / valid.sum().clamp_min(1.0)
+    d_neg = (d * valid).sum(1) / valid.sum(1).clamp_min(1.0)
+    return loss, d_neg
+
+
 def triplet_loss(p: torch.Tensor, q_pos: torch.Tensor, q_neg: torch.Tensor, alpha: float = 5.0,
                  hard_negatives: bool = False, volume_id: torch.Tensor | None = None,
-                 neg_volume_id: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Loss and the (d_pos, d_neg) used, with the sampled or the in-batch hardest negatives."""
+                 neg_volume_id: torch.Tensor | None = None,
+                 all_negatives: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Loss and the (d_pos, d_neg) used: the sampled negatives (the paper), the in-batch hardest
+    (``hard_negatives``) or every in-batch volume of another keypoint (``all_negatives``)."""
     d_pos = euclidean_distance(p, q_pos)
     d_neg = euclidean_distance(p, q_neg)
-    if hard_negatives:
+    if hard_negatives and all_negatives:
+        raise ConfigError("choose hard_negatives or all_negatives, not both")
+    if hard_negatives or all_negatives:
         if volume_id is None or neg_volume_id is None:
-            raise ConfigError("hard-negative mining needs volume_id and neg_volume_id of the batch")
+            raise ConfigError("in-batch negatives need volume_id and neg_volume_id of the batch")
         volume_id = volume_id.to(p.device)
         neg_volume_id = neg_volume_id.to(p.device)
-        d_neg = hardest_negative_distances(p, torch.cat([q_pos, q_neg]), volume_id,
-                                           torch.cat([volume_id, neg_volume_id]), d_neg)
+        cands, cand_ids = torch.cat([q_pos, q_neg]), torch.cat([volume_id, neg_volume_id])
+        if all_negatives:
+            loss, d_neg = all_negative_terms(p, cands, volume_id, cand_ids, d_pos, alpha)
+            return loss, d_pos, d_neg
+        d_neg = hardest_negative_distances(p, cands, volume_id, cand_ids, d_neg)
     return soft_margin_triplet_loss(d_pos, d_neg, alpha), d_pos, d_neg
 
 

@@ -9,7 +9,8 @@ What a step does: a batch of triplets (anchor patch, positive volume, negative v
 ``mmn.dataset.TripletDataset``; volume augmentation as in the authors' code (a random rotation about
 the vertical z axis in [0, 2 pi) and Gaussian jitter sigma = 1 cm clipped at 5 cm, batch-level torch
 ops, seeded); the soft-margin triplet loss (alpha = 5) on L2 descriptors, with the sampled or, with
-``--hard-negatives``, the in-batch hardest negatives; Adam (beta 0.9, 0.999). After every
+``--hard-negatives``, the in-batch hardest negatives, or with ``--all-negatives`` every in-batch volume
+of another keypoint (B - 1 negatives per anchor); Adam (beta 0.9, 0.999). After every
 ``--val-every`` epochs: recall@1 and @5 of each validation patch among all volumes of its submap
 (``mmn.retrieval.recall_at_k``), with chance beside it.
 
@@ -101,6 +102,7 @@ class TrainConfig:
     max_steps: int | None = None          # stop after this many optimiser steps in total
     epoch_size: int | None = None         # triplets per epoch, a fresh seeded subset each epoch (None: all)
     hard_negatives: bool = False          # in-batch hardest negatives (beyond the paper)
+    all_negatives: bool = False           # every in-batch volume of another keypoint (beyond the paper)
     exclude_false_negatives: bool = False  # passed to the dataset's negative sampler
     vgg_weights: str | None = None        # a torchvision-format VGG16 state dict
     augment: bool = True                  # z-rotation + jitter of the volumes (authors' code)
@@ -127,6 +129,8 @@ class TrainConfig:
             raise ConfigError(f"max_steps must be >= 0, got {cfg.max_steps}")
         if cfg.epoch_size is not None and cfg.epoch_size < 1:
             raise ConfigError(f"epoch_size must be >= 1, got {cfg.epoch_size}")
+        if cfg.hard_negatives and cfg.all_negatives:
+            raise ConfigError("choose --hard-negatives or --all-negatives, not both")
         return cfg
 
     def model_config(self) -> ModelConfig:
@@ -1082,7 +1086,8 @@ def _train(cfg: TrainConfig, run_dir: Path, ddp: Dist, dataset, val_set, command
             p, q_pos, q_neg = net(anchor, positive, negative)
             loss, d_pos, d_neg = network.triplet_loss(
                 p, q_pos, q_neg, alpha=cfg.alpha, hard_negatives=cfg.hard_negatives,
-                volume_id=batch.get("volume_id"), neg_volume_id=batch.get("neg_volume_id"))
+                volume_id=batch.get("volume_id"), neg_volume_id=batch.get("neg_volume_id"),
+                all_negatives=cfg.all_negatives)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -1239,6 +1244,9 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
                    help="triplets per epoch: a fresh seeded subset of the training pairs each epoch, so that "
                         "a large dataset is still validated and checkpointed often (default: all pairs)")
     p.add_argument("--hard-negatives", action="store_true", help="in-batch hardest negatives (beyond the paper)")
+    p.add_argument("--all-negatives", action="store_true",
+                   help="the loss over every in-batch volume of another keypoint, B - 1 negatives per anchor "
+                        "instead of one (beyond the paper)")
     p.add_argument("--exclude-false-negatives", action="store_true",
                    help="ask the dataset not to draw negatives that may show the same place")
     p.add_argument("--vgg-weights", default=None, help="torchvision-format VGG16 state dict (ImageNet conv1-4)")

@@ -293,6 +293,26 @@ def test_test_time_data(mined):
         assert np.isfinite(q["T_submap_camera_true"]).all()
 
 
+def test_test_database_uses_the_denser_test_iss_radius(world):
+    run = world.train_runs[0]
+    m = lm.load_map(world.path / "maps" / run)
+    sparse = mining.get_config("paper", test_iss_non_max_radius=None)
+    dense = mining.get_config("paper", test_iss_non_max_radius=0.15)
+    assert mining.test_iss_config(sparse) == sparse.iss
+    assert mining.test_iss_config(dense).non_max_radius == 0.15 and dense.iss.non_max_radius == 0.3
+    pts = m.load_submap(0).points.astype(np.float64)
+    a = mining.mine_submap(m, 0, sparse, test=True, show_progress=False)
+    b = mining.mine_submap(m, 0, dense, test=True, show_progress=False)
+    train_iss = len(K.iss_keypoints(pts, dense.iss))
+    test_iss = len(K.iss_keypoints(pts, mining.test_iss_config(dense)))
+    assert test_iss != train_iss
+    # a test submap's database is detected with the test radius, a training submap's with the training one
+    assert b.counts["iss_keypoints"] == test_iss and a.counts["iss_keypoints"] == train_iss
+    assert mining.mine_submap(m, 0, dense, show_progress=False).counts["iss_keypoints"] == train_iss
+    with pytest.raises(ConfigError):
+        mining.get_config("paper", test_iss_non_max_radius=0.0)
+
+
 def test_authors_code_configuration_rules(world):
     run = world.train_runs[1]
     m = lm.load_map(world.path / "maps" / run)

@@ -92,6 +92,31 @@ def test_hardest_negative_excludes_the_same_keypoint_and_falls_back():
     assert only_same.numpy() == pytest.approx([-1.0])
 
 
+def test_all_negatives_loss_matches_a_hand_computation():
+    anchor = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
+    q_pos = torch.tensor([[0.6, 0.8], [0.0, 1.0]])
+    q_neg = torch.tensor([[-1.0, 0.0], [0.8, 0.6]])
+    ids, neg_ids = torch.tensor([3, 4]), torch.tensor([4, 5])
+    loss, d_pos, d_neg = triplet_loss(anchor, q_pos, q_neg, alpha=5.0, volume_id=ids, neg_volume_id=neg_ids,
+                                      all_negatives=True)
+    cands = np.array([[0.6, 0.8], [0.0, 1.0], [-1.0, 0.0], [0.8, 0.6]])
+    cand_ids = [3, 4, 4, 5]
+    dp = [math.dist([1, 0], [0.6, 0.8]), 0.0]
+    terms, means = [], []
+    for a, (x, i) in enumerate(zip([[1.0, 0.0], [0.0, 1.0]], [3, 4])):
+        ds = [math.dist(x, c) for c, j in zip(cands, cand_ids) if j != i]   # every other keypoint's volume
+        terms += [math.log1p(math.exp(5.0 * (dp[a] - d))) for d in ds]
+        means.append(sum(ds) / len(ds))
+    assert float(loss) == pytest.approx(sum(terms) / len(terms), rel=1e-5)
+    assert d_pos.numpy() == pytest.approx(dp, abs=1e-5)
+    assert d_neg.numpy() == pytest.approx(means, rel=1e-5)
+    with pytest.raises(ConfigError):
+        triplet_loss(anchor, q_pos, q_neg, all_negatives=True)
+    with pytest.raises(ConfigError):
+        triplet_loss(anchor, q_pos, q_neg, volume_id=ids, neg_volume_id=neg_ids, all_negatives=True,
+                     hard_negatives=True)
+
+
 def test_triplet_loss_hard_negatives_need_ids_and_are_never_easier():
     g = torch.Generator().manual_seed(3)
     p, qp, qn = (torch.nn.functional.normalize(torch.randn(8, 16, generator=g), dim=1) for _ in range(3))

@@ -290,6 +290,12 @@ def test_hard_negatives_and_cli(tmp_path, capsys):
     assert (out / "loss_curve.png").stat().st_size > 1000
     with pytest.raises(MissingFileError):
         T.main(["--data", str(tmp_path / "no-dataset"), "--out", str(tmp_path / "x"), "--no-progress"])
+    rc = T.main(["--data", "synthetic:24", "--preset", "tiny", "--out", str(tmp_path / "all"), "--batch-size", "8",
+                 "--max-steps", "2", "--all-negatives", "--val-every", "0", "--no-progress"])
+    assert rc == 0 and T.read_checkpoint(tmp_path / "all" / "last.pt")["train_config"]["all_negatives"]
+    with pytest.raises(ConfigError):
+        T.main(["--data", "synthetic:24", "--preset", "tiny", "--out", str(tmp_path / "both"), "--max-steps", "1",
+                "--all-negatives", "--hard-negatives", "--no-progress"])
 
 
 def test_vgg_weights_are_used_and_recorded(tmp_path):
