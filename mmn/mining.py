@@ -43,7 +43,7 @@ position) and its true position, projected with the true camera pose, lies withi
 keypoint. Both the kept data (occlusion test on) and the same mining without the test are scored,
 so the report always says what the test changes. Every rule counts what it rejected. Measured with
 ``python -m mmn dataset``: 97.4 % with the test and 84.0 % without on the tiny world (693 training
-pairs), 96.6 % and 85.3 % on the small one (12,525 training pairs). Nearly all remaining errors are visible keypoints whose true projection
+pairs), 96.8 % and 85.6 % on the small one (12,525 training pairs; pairs of every split). Nearly all remaining errors are visible keypoints whose true projection
 lies 3-4 px from the SIFT keypoint: the simulated INS drifts a few centimetres in the seconds between
 a scan and an image, which moves projections by 0.3-0.5 px and decides matches at the edge of the
 3 px rule (the finer the image, the more pixels the same drift). The occlusion margin (0.3 m) and

@@ -261,7 +261,7 @@ def _conditions_for(base: tuple, runs: int) -> tuple:
 #   tiny  3 x 300 m, 256^2 at 2.5 Hz, 593 images: 50 CPU s in the workers + 4 s in the main
 #         process -> 30 s on 2 idle cores; mining 30 s; 693 training pairs (>= 500).
 #   small 5 x 1 km, 288^2 at 5 Hz, 6,855 images: 6 min 32 s on 2 idle cores (391 s generating,
-#         12.4 CPU min); mining 2.3 min; 12,525 training pairs (>= 10,000; mining precision 96.6 %).
+#         12.4 CPU min); mining 2.3 min; 12,525 training pairs (>= 10,000; mining precision 96.8 %).
 #         Alternatives measured on the idle machine with OpenCV's default SIFT contrast threshold
 #         (0.04; the kit's 0.005 adds ~30 % pairs): 320^2 at 4 Hz 6,804 pairs, 320^2 at 6 Hz
 #         10,837 pairs in 9.2 min, 288^2 at 6 Hz 11,043 pairs in 8.5 min. Pairs grow with the frame
