@@ -9,6 +9,9 @@ builds the Lidar maps if they are missing, mines every submap (:mod:`mmn.mining`
 processes), writes one folder per submap atomically (so an interrupted build resumes where it
 stopped), then the index and a report (pairs per run and per class, keypoint counts, rejections by
 rule, mining precision against the world's truth with and without the occlusion test).
+``--held-out-only`` mines just the held-out traversal (the test data a trained checkpoint is
+evaluated on; what ``python -m mmn demo`` builds): the dataset is marked partial, its train and val
+splits refuse to open, and a later build without the flag mines the rest.
 
 **Split** (the paper's Sec. V-A): the world's ``test_run`` is held out whole, plus the last 10 % of the
 submaps (at least one) of every other traversal -> ``test``. The validation split is carved out of the
@@ -250,11 +253,15 @@ def default_output(world_dir: str | os.PathLike, conf: str = "paper", occlusion:
 def build_dataset(world_dir: str | os.PathLike, out: str | os.PathLike | None = None,
                   conf: str = "paper", workers: int = 2, overwrite: bool = False,
                   config: mining.MiningConfig | None = None, show_progress: bool | None = None,
-                  **overrides) -> BuildReport:
+                  held_out_only: bool = False, **overrides) -> BuildReport:
     """Mine every submap of a synthetic world and write the dataset (resumable; see module doc).
 
     ``conf`` names a :data:`mmn.mining.CONFS` entry; ``overrides`` change its fields
-    (``occlusion=False`` ...); ``config`` replaces both.
+    (``occlusion=False`` ...); ``config`` replaces both. ``held_out_only`` mines only the submaps of
+    the held-out traversal (``world.test_run``): what localisation with a trained checkpoint needs
+    (``python -m mmn demo``), about a fifth of the work. Such a dataset is marked partial
+    (``dataset.json`` ``partial``); its train and val splits refuse to open, and building again
+    without the flag mines the rest (the mined submaps are kept).
     """
     from .lidar_map import build_map, load_map
     from .world import World
@@ -304,6 +311,8 @@ def build_dataset(world_dir: str | os.PathLike, out: str | os.PathLike | None = 
             if stats is not None:
                 done[(run, k)] = stats
                 continue
+            if held_out_only and run != world.test_run:
+                continue
             tasks.append({"world": str(world.path), "has_world": True, "maps": str(maps_dir), "run": run,
                           "submap": k, "config": cfg.to_dict(), "digest": digest, "split": split,
                           "test": split == "test", "unit": str(unit)})
@@ -339,6 +348,7 @@ def build_dataset(world_dir: str | os.PathLike, out: str | os.PathLike | None = 
     bar.close()
 
     meta = _write_index(out, world, cfg, splits, done)
+    complete = meta.get("partial") is None
     report = _report(out, world, cfg, splits, done, meta)
     report["timing"] = {"maps_s": t_maps, "mining_s": t_mine, "total_s": time.perf_counter() - t_start,
                         "workers": workers, "mined_submaps": len(tasks), "reused_submaps": reused,
@@ -346,15 +356,18 @@ def build_dataset(world_dir: str | os.PathLike, out: str | os.PathLike | None = 
     write_json_atomic(out / "report.json", report)
     (out / _BUILDING).unlink(missing_ok=True)
     write_json_atomic(out / _BUILDING, {"conf": cfg.name, "config_digest": digest,
-                                        "config": cfg.to_dict(), "complete": True})
+                                        "config": cfg.to_dict(), "complete": complete,
+                                        "held_out_complete": all(
+                                            key in done for key in splits if key[0] == world.test_run)})
     return BuildReport(out, report)
 
 
 def _write_index(out: Path, world, cfg: mining.MiningConfig, splits: dict, done: dict) -> dict:
     cameras = list(world.meta.get("cameras", ["mono_left", "mono_right"]))
     entries: dict[str, list] = {"train": [], "val": [], "test": []}
+    missing = [key for key in splits if key not in done]      # a held-out-only (partial) build
     for run in world.runs:
-        ks = sorted(k for (r, k) in splits if r == run)
+        ks = sorted(k for (r, k) in splits if r == run and (r, k) in done)
         for k in ks:
             st = done[(run, k)]
             e = {"run": run, "submap": k, "dir": f"submaps/{run}/{k:03d}",
@@ -378,7 +391,11 @@ def _write_index(out: Path, world, cfg: mining.MiningConfig, splits: dict, done:
                           "traversal; val: 10% of the rest (>= 1 when >= 2 remain) from the end of the "
                           "training block of each training traversal in turn; train: the rest",
             "splits": entries, "counts": counts, "files": SCHEMA,
-            "classes": list(classes.NAMES)}
+            "classes": list(classes.NAMES),
+            "partial": ({"mined_runs": sorted({r for (r, _) in done}), "missing_submaps": len(missing),
+                         "why": "built for evaluation only (held_out_only): the held-out traversal's "
+                                "submaps; build again without it to mine the rest"}
+                        if missing else None)}
     write_json_atomic(out / "dataset.json", meta)
     for split, units in entries.items():
         _write_csv(out, split, units, cameras)
@@ -520,10 +537,12 @@ def _pct(x) -> str:
     return "-" if x is None else f"{100 * x:.1f} %"
 
 
-def ensure_dataset(world, conf: str = "paper", out=None, workers: int = 2, **overrides) -> "DatasetInfo":
+def ensure_dataset(world, conf: str = "paper", out=None, workers: int = 2, held_out_only: bool = False,
+                   **overrides) -> "DatasetInfo":
     """The dataset of ``world`` (a :class:`mmn.world.World` or its folder), built if missing,
     resumed if unfinished, rebuilt (with a warning) if it was mined with other settings. A dataset
-    is derived data: calling this again is cheap."""
+    is derived data: calling this again is cheap. ``held_out_only``: the held-out traversal's
+    submaps suffice (see :func:`build_dataset`); a complete dataset serves as well."""
     world_dir = Path(getattr(world, "path", world))
     root = Path(out) if out is not None else default_output(world_dir, conf, overrides.get("occlusion"),
                                                           overrides.get("suppression_3d_m", "default"))
@@ -532,13 +551,15 @@ def ensure_dataset(world, conf: str = "paper", out=None, workers: int = 2, **ove
     if (root / _BUILDING).exists():
         building = read_json(root / _BUILDING)
         if building.get("config_digest") == cfg.digest():
-            if building.get("complete") and (root / "dataset.json").exists():
+            ready = building.get("complete") or (held_out_only and building.get("held_out_complete"))
+            if ready and (root / "dataset.json").exists():
                 return DatasetInfo(root)
         else:
             warnings.warn(f"{root}: mined with other settings (conf {building.get('conf')!r}); "
                           "rebuilding it", MMNWarning, stacklevel=2)
             overwrite = True
-    build_dataset(world_dir, root, config=cfg, workers=workers, overwrite=overwrite)
+    build_dataset(world_dir, root, config=cfg, workers=workers, overwrite=overwrite,
+                  held_out_only=held_out_only)
     return DatasetInfo(root)
 
 
@@ -589,7 +610,17 @@ class DatasetInfo:
     def units(self, split: str) -> list[dict]:
         if split not in self.meta["splits"]:
             raise ConfigError(f"unknown split {split!r}; the dataset has {sorted(self.meta['splits'])}")
+        if self.partial and split in ("train", "val"):
+            raise DataFormatError(f"this dataset was built for evaluation only (the held-out traversal; "
+                                  f"{self.meta['partial'].get('missing_submaps')} submaps not mined), so it "
+                                  f"has no {split} split yet; finish it with 'python -m mmn dataset "
+                                  f"{self.world_path}'", self.root / "dataset.json")
         return list(self.meta["splits"][split])
+
+    @property
+    def partial(self) -> bool:
+        """True for a held-out-only build (see :func:`build_dataset`)."""
+        return bool(self.meta.get("partial"))
 
     @property
     def world_path(self) -> Path:
@@ -1171,6 +1202,9 @@ def main(argv=None, prog=None) -> int:
                    help="3D keypoint suppression radius in metres (paper 4; 0 = off, as in some of "
                         "the authors' later runs: ~5x more training volumes)")
     p.add_argument("--overwrite", action="store_true", help="delete an existing dataset in --out first")
+    p.add_argument("--held-out-only", action="store_true",
+                   help="mine only the held-out traversal (enough to evaluate a trained checkpoint; "
+                        "run again without it to finish the dataset)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     a = p.parse_args(argv)
     overrides = {}
@@ -1183,7 +1217,8 @@ def main(argv=None, prog=None) -> int:
             p.error("--suppression-3d must be >= 0")
         overrides["suppression_3d_m"] = a.suppression_3d or None
     res = build_dataset(a.world, a.out, conf=a.conf, workers=a.workers, overwrite=a.overwrite,
-                        show_progress=False if a.no_progress else None, **overrides)
+                        show_progress=False if a.no_progress else None, held_out_only=a.held_out_only,
+                        **overrides)
     print(res.table())
     print(f"-> {res.path}")
     return 0

@@ -8,8 +8,10 @@
 Steps (each resumable, so a second run only re-evaluates):
 
 1. the world (:func:`mmn.world.ensure_world`; generated if missing, default preset ``small``);
-2. its Lidar maps and the 2D-3D dataset with the held-out traversal's test queries
-   (:func:`mmn.dataset.ensure_dataset`, which builds the maps when missing);
+2. its Lidar maps and the held-out traversal's test data (:func:`mmn.dataset.ensure_dataset` with
+   ``held_out_only=True``: a trained checkpoint needs no training pairs, so only the held-out
+   traversal's submaps are mined -- a fifth of the mining; notebooks 03-04 or ``python -m mmn
+   dataset`` finish the dataset later, reusing them);
 3. the checkpoint: ``--checkpoint`` or the shipped one (:func:`mmn.train.default_checkpoint`);
 4. localisation of the held-out traversal's query images (:func:`mmn.localize.evaluate`) under
    both protocols -- ``honest`` (all top-K candidates, no ground truth) and ``paper`` (the authors'
@@ -27,9 +29,10 @@ It prints a Table I-style table and writes, atomically, into ``--out`` (default
   ``success_curves.png`` (the paper's Fig. 8) and ``recall.png`` (its Fig. 6).
 
 **Frames.** Embedding every SIFT patch of every query image is the expensive step on a CPU
-(~100-200 patches/s on 2 cores), so by default the demo evaluates at most ``--max-frames`` (100)
-query images of the held-out traversal: every n-th image of each submap, n chosen to stay below
-that number (consecutive images are under a metre apart). The choice is printed and recorded in
+(~350 patches/s on 2 cores with the cpu preset, ``benchmarks/bench_embed.py``), so by default the
+demo evaluates at most ``--max-frames`` (100) query images of the held-out traversal: every n-th
+image of each submap, n chosen to stay below that number (consecutive images are under a metre
+apart). The choice is printed and recorded in
 ``results.json`` (``info.frame_stride``, ``info.frames_evaluated``, ``info.frames_total``);
 ``--all-frames`` evaluates every image.
 """
@@ -143,8 +146,8 @@ def run_demo(preset: str = DEFAULT_PRESET, seed: int = 0, out=None, checkpoint=N
         else:
             log(f"[demo] world: preset {preset}, seed {seed} (generated if missing)")
             world = W.ensure_world(preset, seed=seed)
-        log(f"[demo] world at {world.path}; maps and dataset (built if missing)")
-        info = D.ensure_dataset(world)
+        log(f"[demo] world at {world.path}; maps and the held-out traversal's test data (built if missing)")
+        info = D.ensure_dataset(world, held_out_only=True)
     t_data = time.perf_counter() - t0
     total = count_test_frames(info.root)
     stride = int(frame_stride) if frame_stride is not None else choose_stride(total, max_frames)
@@ -170,6 +173,11 @@ def run_demo(preset: str = DEFAULT_PRESET, seed: int = 0, out=None, checkpoint=N
     ch = dict(zip(ev.recall["ks"], ev.recall["chance"]))
     log(f"\ntop-K recall of the ground-truth pairs: @1 {rec[1]:.3f} (chance {ch[1]:.3f}), "
         f"@5 {rec[5]:.3f} (chance {ch[5]:.3f}), @10 {rec[10]:.3f} (chance {ch[10]:.3f})")
+    honest = results["protocols"].get("honest") or {}
+    if honest.get("frames_with_4_correct") is not None:
+        log(f"honest ceiling: {honest['frames_with_4_correct']} of {honest['frames']} images "
+            f"({100 * honest['frames_with_4_correct_rate']:.1f} %) have >= 4 correct matches among their "
+            f"top-{ev.info['settings']['k']} candidates; no outlier filter can localise the others")
     log(f"[demo] wrote {out / 'results.json'} and figures in {time.perf_counter() - t0:.0f} s")
     return results
 

@@ -746,6 +746,9 @@ def summarize(records: Iterable, gates: Sequence[tuple[float, float]] = GATES) -
     frames (the paper's denominator is not documented). ``median_*`` are over frames with a pose
     (``localised``); ``mean_*_success``/``median_*_success`` over successful frames at the paper's
     gate, as the paper averages. ``success_rate_authors`` uses their Euler-norm gate (10 m, 0.8 rad).
+    ``frames_with_4_correct(_rate)``: frames whose candidates hold at least 4 ground-truth-correct
+    matches -- the most that any outlier filter or RANSAC could localise from these candidates
+    (a diagnostic; the protocol itself never looks at ground truth).
     """
     recs = _records(records)
     n = len(recs)
@@ -765,6 +768,8 @@ def summarize(records: Iterable, gates: Sequence[tuple[float, float]] = GATES) -
             fails[x.failure or "unknown"] = fails.get(x.failure or "unknown", 0) + 1
     corr_ratio = [x.num_correct / x.num_correspondences for x in recs
                   if x.num_correct is not None and x.num_correspondences > 0]
+    # A ceiling for any outlier filter: PnP needs at least 4 correct matches among the candidates.
+    reachable = [x.num_correct >= MIN_CORRESPONDENCES for x in recs if x.num_correct is not None]
     out: dict[str, Any] = {
         "protocol": _common(recs, "protocol"),
         "estimator": _common(recs, "estimator"),
@@ -791,6 +796,8 @@ def summarize(records: Iterable, gates: Sequence[tuple[float, float]] = GATES) -
         "mean_inliers_success": _stat(np.mean, inl[ok]),
         "mean_correspondences": _stat(np.mean, np.array([x.num_correspondences for x in recs], float)),
         "mean_correct_ratio": _stat(np.mean, np.array(corr_ratio, float)),
+        "frames_with_4_correct": int(sum(reachable)) if reachable else None,
+        "frames_with_4_correct_rate": _rate(sum(reachable), n) if reachable else None,
         "mean_time_s": _stat(np.mean, times),
         "median_time_s": _stat(np.median, times),
     }

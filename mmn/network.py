@@ -420,15 +420,21 @@ class MatchNet(nn.Module):
 
     @torch.no_grad()
     def embed_patches(self, patches, batch_size: int = 256, progress: bool = False) -> np.ndarray:
-        """Descriptors (n, D) float32 of uint8 RGB patches (n, 3, H, W) (numpy or torch), eval mode."""
-        return self._embed(self.image_branch, patches, batch_size, progress, "patches")
+        """Descriptors (n, D) float32 of uint8 RGB patches (n, 3, H, W) (numpy or torch), eval mode.
+
+        Runs an inference copy of the image branch (:func:`fold_batch_norm`, channels-last memory):
+        the same descriptors to float rounding, ~1.7x faster on a 2-core CPU
+        (``benchmarks/bench_embed.py``)."""
+        branch = fold_batch_norm(self.image_branch).to(memory_format=torch.channels_last)
+        return self._embed(branch, patches, batch_size, progress, "patches", channels_last=True)
 
     @torch.no_grad()
     def embed_volumes(self, volumes, batch_size: int = 256, progress: bool = False) -> np.ndarray:
         """Descriptors (n, D) float32 of volumes (n, N, 3) float32 (numpy or torch), eval mode."""
         return self._embed(self.point_branch, volumes, batch_size, progress, "volumes")
 
-    def _embed(self, branch: nn.Module, data, batch_size: int, progress: bool, what: str) -> np.ndarray:
+    def _embed(self, branch: nn.Module, data, batch_size: int, progress: bool, what: str,
+               channels_last: bool = False) -> np.ndarray:
         from .utils import progress as progress_bar
 
         n = len(data)
@@ -437,13 +443,35 @@ class MatchNet(nn.Module):
         self.eval()
         try:
             starts = range(0, n, batch_size)
-            for s in progress_bar(starts, desc=f"embed {what}", disable=not progress):
-                chunk = data[s:s + batch_size]
-                chunk = torch.from_numpy(np.ascontiguousarray(chunk)) if isinstance(chunk, np.ndarray) else chunk
-                out[s:s + len(chunk)] = branch(chunk.to(self.device)).float().cpu().numpy()
+            with torch.inference_mode():
+                for s in progress_bar(starts, desc=f"embed {what}", disable=not progress):
+                    chunk = data[s:s + batch_size]
+                    chunk = torch.from_numpy(np.ascontiguousarray(chunk)) if isinstance(chunk, np.ndarray) else chunk
+                    chunk = chunk.to(self.device)
+                    if channels_last:
+                        chunk = chunk.contiguous(memory_format=torch.channels_last)
+                    out[s:s + len(chunk)] = branch(chunk).float().cpu().numpy()
         finally:
             self.train(was_training)
         return out
+
+
+def fold_batch_norm(branch: "ImageBranch") -> "ImageBranch":
+    """An eval-mode copy of an image branch with each convolution's batch norm folded into it.
+
+    At inference a batch norm is an affine map per channel, so conv + BN is one convolution with
+    rescaled weights and a bias: fewer passes over the feature maps, same outputs to float
+    rounding. The branch itself is left untouched (training goes on with its batch norms)."""
+    import copy
+
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    folded = copy.deepcopy(branch).eval()
+    if folded.conv_norms is not None:
+        for name in list(folded.convs.keys()):
+            folded.convs[name] = fuse_conv_bn_eval(folded.convs[name], folded.conv_norms[name])
+            folded.conv_norms[name] = nn.Identity()
+    return folded
 
 
 def build_model(config: ModelConfig | str | dict = "paper") -> MatchNet:

@@ -154,7 +154,7 @@ def embed_test_data(model, dataset_root, traversal: str | None = None, frame_str
     :func:`evaluation_submaps`), embedding each submap's volumes once and every SIFT patch of the
     evaluated query images.
 
-    Embedding is the expensive step (on 2 CPU cores ~100-200 patches/s with the cpu preset), so
+    Embedding is the expensive step (on 2 CPU cores ~350 patches/s with the cpu preset), so
     ``frame_stride`` evaluates every n-th query image of each submap (consecutive frames are
     0.3-1 m apart) and ``cache_dir`` keeps the descriptors per submap in
     ``cache_dir/<model digest>/<run>/<submap>_s<stride>.npz`` (written atomically; a rerun with

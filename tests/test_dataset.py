@@ -157,6 +157,36 @@ def test_resume_mines_only_missing_submaps_and_reproduces_them(built, world, tmp
         D.build_dataset(world.path, out, conf="authors-code", workers=1, show_progress=False)
 
 
+def test_held_out_only_build_and_finishing_it(built, world, tmp_path):
+    """``held_out_only`` mines just the held-out traversal (what the demo needs), refuses to serve
+    train/val, and a later full build mines the rest into the same files as a full build."""
+    out = tmp_path / "held_out"
+    res = D.build_dataset(world.path, out, workers=1, show_progress=False, held_out_only=True)
+    full = D.DatasetInfo(built.path)
+    expected = [(e["run"], e["submap"]) for e in full.units("test") if e["run"] == world.test_run]
+    assert res.report["timing"]["mined_submaps"] == len(expected) > 0
+    info = D.DatasetInfo(out)
+    assert info.partial and info.meta["partial"]["mined_runs"] == [world.test_run]
+    assert [(e["run"], e["submap"]) for e in info.units("test")] == expected
+    for split in ("train", "val"):
+        with pytest.raises(DataFormatError, match="evaluation only") as err:
+            info.units(split)
+        assert "dataset.json" in str(err.value)
+    mined = _digest(out)
+    reference = _digest(built.path)
+    for name in (k for k in mined if k.startswith("submaps/")):
+        assert mined[name] == reference[name]                  # the same bytes as a full build
+    # ensure_dataset: held-out-only is satisfied as it is; a full request finishes the dataset
+    stamp = (out / "dataset.json").stat().st_mtime_ns
+    assert D.ensure_dataset(world.path, out=out, workers=1, held_out_only=True).partial
+    assert (out / "dataset.json").stat().st_mtime_ns == stamp
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", MMNWarning)
+        done = D.ensure_dataset(world.path, out=out, workers=1)
+    assert not done.partial and done.units("train")
+    assert _digest(out) == reference
+
+
 def test_same_seed_same_files(world, tmp_path):
     m = lm.load_map(world.path / "maps" / world.train_runs[1])
     a = mining.mine_submap(m, 1, truth=world.truth(world.train_runs[1]), test=True)

@@ -79,6 +79,30 @@ def test_results_json_shape(demo_run):
     records = json.loads((out / "records.json").read_text())
     assert len(records) == 5 * n
     assert not list(out.glob(".*.tmp*"))        # nothing half-written
+    # the honest ceiling: frames whose top-K candidates hold >= 4 correct matches, from the records
+    honest = on_disk["protocols"]["honest"]
+    reachable = sum(r["num_correct"] >= 4 for r in records if r["protocol"] == "honest")
+    assert honest["frames_with_4_correct"] == reachable
+    assert honest["frames_with_4_correct_rate"] == pytest.approx(reachable / n)
+    assert f"honest ceiling: {reachable} of {n} images" in log
+
+
+def test_demo_mines_only_the_held_out_traversal(info, checkpoint, tmp_path, monkeypatch):
+    """From a world folder the demo asks for the held-out traversal's data only (a checkpoint
+    needs no training pairs); mmn.dataset's test covers what that build does."""
+    asked = {}
+
+    class Stop(Exception):
+        pass
+
+    def fake_ensure(world, **kwargs):
+        asked.update(kwargs, world=world.path)
+        raise Stop
+
+    monkeypatch.setattr(D, "ensure_dataset", fake_ensure)
+    with pytest.raises(Stop):
+        demo.run_demo(world_dir=info.world_path, checkpoint=checkpoint, out=tmp_path, log=lambda *_: None)
+    assert asked == {"held_out_only": True, "world": info.world_path}
 
 
 def test_oracle_localises_against_ground_truth(demo_run, info):

@@ -412,7 +412,14 @@ def test_summary_numbers():
     gates = {(g["t_m"], g["r_deg"]): g["successes"] for g in s["gates"]}
     assert gates == {(10.0, 45.0): 2, (5.0, 10.0): 2, (2.0, 5.0): 1, (0.5, 2.0): 0}
     assert s["failures"] == {"no_solution": 1}
+    assert s["frames_with_4_correct"] is None          # no ground truth counts in these records
     json.dumps(s, allow_nan=False)
+    # the ceiling counts frames whose candidates hold >= 4 correct matches, over all frames
+    counted = [_rec(t=1.0, r=1.0) for _ in range(4)]
+    for rec, c in zip(counted, (0, 3, 4, 12)):
+        rec.num_correct = c
+    s = L.summarize(counted)
+    assert s["frames_with_4_correct"] == 2 and s["frames_with_4_correct_rate"] == pytest.approx(0.5)
     # the authors' gate (0.8 rad on the Euler norm ~ 45.8 deg) can differ from the geodesic one
     odd = [_rec(t=1.0, r=40.0, e=0.9)]
     assert L.summarize(odd)["success_rate"] == 1.0 and L.summarize(odd)["success_rate_authors"] == 0.0

@@ -263,6 +263,30 @@ def test_embed_is_batched_eval_and_restores_the_mode():
     np.testing.assert_allclose(np.linalg.norm(v, axis=1), 1, atol=1e-5)
 
 
+def test_embed_patches_folds_batch_norm_without_changing_the_descriptors():
+    """embed_patches runs a copy with each conv's batch norm folded in: the descriptors equal the
+    branch's own eval-mode output, and the model (its batch norms, its statistics) is untouched."""
+    cfg = PRESETS["cpu"]
+    torch.manual_seed(0)
+    model = MatchNet(cfg)
+    g = torch.Generator().manual_seed(1)
+    for bn in model.image_branch.conv_norms.values():     # non-trivial statistics, as after training
+        bn.running_mean.uniform_(-0.5, 0.5, generator=g)
+        bn.running_var.uniform_(0.5, 2.0, generator=g)
+        bn.weight.data.uniform_(0.5, 1.5, generator=g)
+        bn.bias.data.uniform_(-0.2, 0.2, generator=g)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    patches = _patches(6).numpy()
+    with torch.no_grad():
+        reference = model.image_branch.eval()(torch.from_numpy(patches)).numpy()
+    fast = model.embed_patches(patches, batch_size=4)
+    np.testing.assert_allclose(fast, reference, atol=1e-5)
+    folded = network.fold_batch_norm(model.image_branch)
+    assert all(isinstance(m, torch.nn.Identity) for m in folded.conv_norms.values())
+    assert all(isinstance(m, torch.nn.BatchNorm2d) for m in model.image_branch.conv_norms.values())
+    assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
+
+
 def test_config_validation():
     with pytest.raises(ConfigError):
         ModelConfig(patch_size=100)
