@@ -470,7 +470,7 @@ def _report(out: Path, world, cfg, splits: dict, done: dict, meta: dict) -> dict
     known = test["gt_pairs_known"]
     test["gt_precision"] = test["gt_pairs_correct"] / known if known else None
     return {"format": FORMAT + "-report", "dataset": str(out), "conf": cfg.name,
-            "occlusion_test": cfg.occlusion, "counts": meta["counts"],
+            "occlusion_test": cfg.occlusion, "counts": meta["counts"], "partial": meta.get("partial"),
             "rejections": _sum_counts(all_stats), "per_run": runs, "per_class": per_class,
             "precision": _sum_precision(all_stats),
             "precision_per_split": {s: _sum_precision(sts) for s, sts in by_split.items()},
@@ -486,6 +486,9 @@ def format_report(report: dict) -> str:
     lines.append(f"  pairs: train {c['train']['pairs']:,}  val {c['val']['pairs']:,}  test "
                  f"{c['test']['pairs']:,}   volumes: train {c['train']['volumes']:,}  val "
                  f"{c['val']['volumes']:,}  test {c['test']['volumes']:,}")
+    if report.get("partial"):
+        lines.append(f"  partial: held-out traversal only ({report['partial']['missing_submaps']} submaps "
+                     f"not mined; build again without --held-out-only to finish it)")
     lines.append("")
     lines.append(f"  precision vs truth with the occlusion test ('occl. on') and without ('occl. off'); "
                  f"the data is mined {'with' if report['occlusion_test'] else 'without'} it")

@@ -165,6 +165,7 @@ def test_held_out_only_build_and_finishing_it(built, world, tmp_path):
     full = D.DatasetInfo(built.path)
     expected = [(e["run"], e["submap"]) for e in full.units("test") if e["run"] == world.test_run]
     assert res.report["timing"]["mined_submaps"] == len(expected) > 0
+    assert "partial: held-out traversal only" in res.table()
     info = D.DatasetInfo(out)
     assert info.partial and info.meta["partial"]["mined_runs"] == [world.test_run]
     assert [(e["run"], e["submap"]) for e in info.units("test")] == expected
