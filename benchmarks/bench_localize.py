@@ -5,8 +5,9 @@
     python benchmarks/bench_localize.py --quick --real [--world DIR] [--checkpoint PT]
 
 Three parts on synthetic data with a known camera pose (``mmn.localize.synthetic_*``), and with
-``--real`` a fourth on real test frames of a world (time per frame per estimator and K, the
-top-K search, building a SIFT map, describing a query with SIFT):
+``--real`` a fifth on real test frames of a world (time per frame per estimator and K, the
+top-K search, building a SIFT map, describing a query with SIFT; ``vote`` with the checkpoint's
+match likelihood):
 
 1. Outlier ratio sweep (500 correspondences, correct 2D keypoints paired with wrong 3D points):
    the paper's EPnP-RANSAC at several iteration budgets vs MAGSAC (USAC + P3P + LO + LM).
@@ -15,6 +16,8 @@ top-K search, building a SIFT map, describing a query with SIFT):
    K in {1, 3, 5, 10}: time per frame and success at (10 m, 45 deg) per estimator and protocol.
 3. Chance consensus: inlier counts of the best pose when no correspondence is correct (random
    protocol), the number a ``min_inliers`` rejection threshold has to beat.
+4. Gravity-aware pose voting (``mmn.pose_voting``, estimator ``vote``) against MAGSAC on a
+   synthetic street (40 correct matches, known up direction and camera height), 50-99.5 % outliers.
 
 The descriptors are simulated, so the success rates say how the estimators cope with a given
 share of correct candidates, not how well the network retrieves.
@@ -115,6 +118,30 @@ def chance_consensus(frames: int) -> None:
         print(f"| {k} | {300 * k} | {np.median(inl):.0f} | {max(inl)} | {ok}/{frames} |")
 
 
+def vote_sweep(frames: int) -> None:
+    from mmn import pose_voting as V
+
+    print(f"\n## 4. Pose voting vs MAGSAC on a synthetic street ({frames} frames per cell, 40 correct, "
+          "success = within 0.5 m / 2 deg)\n")
+    ratios = (0.5, 0.9, 0.95, 0.99, 0.995)
+    print("| estimator | " + " | ".join(f"{100 * r:g} % out" for r in ratios) + " |")
+    print("|---|" + "---:|" * len(ratios))
+    for est in ("magsac", "vote"):
+        cells = []
+        for ratio in ratios:
+            ok, times = 0, []
+            for i in progress(range(frames), desc=f"{est} {ratio}", leave=False):
+                st = V.synthetic_street(i, 40, int(round(40 * ratio / (1 - ratio))))
+                opts = {"prior": V.VotePrior(st.gravity_image, st.ground, st.camera_height_m)} if est == "vote" else {}
+                res = L.estimate_pose(st.points2d, st.points3d, st.K, est, seed=i, **opts)
+                times.append(res.time_s)
+                if res.success:
+                    T = res.T_world_camera()
+                    ok += bool(np.linalg.norm(T[:3, 3] - st.centre) < 0.5)
+            cells.append(f"{ok}/{frames}, {1000 * np.median(times):.0f} ms")
+        print(f"| {est} | " + " | ".join(cells) + " |")
+
+
 def real_frames(path, preset: str, seed: int, checkpoint, frames: int) -> None:
     """Time per frame on real test frames of a world: per estimator and K, honest protocol
     (descriptors from the checkpoint), plus retrieval, SIFT-map building and query SIFT."""
@@ -126,9 +153,12 @@ def real_frames(path, preset: str, seed: int, checkpoint, frames: int) -> None:
     from mmn.world import World
 
     torch.set_num_threads(2)
+    from mmn.pose_voting import checkpoint_likelihood
+
     info = L.resolve_dataset(path, preset, seed)
-    model, _ = load_checkpoint(resolve_checkpoint(checkpoint))
-    print(f"\n## 4. Real test frames ({info.world_path.name}, held-out traversal, {frames} frames)\n")
+    ckpt = resolve_checkpoint(checkpoint)
+    model, _ = load_checkpoint(ckpt)
+    print(f"\n## 5. Real test frames ({info.world_path.name}, held-out traversal, {frames} frames)\n")
     t0 = time.perf_counter()
     sd = next(embed_test_data(model, info.root, frame_stride=1, show_progress=False,
                               cache_dir=info.root / "cache" / "descriptors"))
@@ -163,6 +193,22 @@ def real_frames(path, preset: str, seed: int, checkpoint, frames: int) -> None:
                 ok += r.success()
             print(f"| {est} | {sampler} | {k} | {np.mean(cands):.0f} | {1000 * np.mean(search):.1f} ms | "
                   f"{1000 * np.median(times):.0f} ms | {1000 * np.mean(times):.0f} ms | {ok}/{len(qs)} |")
+    mapping = [r for r in info.meta["world"]["runs"] if r != sd.run]
+    t0 = time.perf_counter()
+    vote = L.VoteContext(L.submap_ground(info.world_path, sd.run, sd.submap),
+                         L.rig_camera_height(info.world_path, mapping), checkpoint_likelihood(ckpt, model))
+    print(f"| vote priors (ground model, camera height {vote.camera_height_m:.2f} m) | | | | "
+          f"{1000 * (time.perf_counter() - t0):.0f} ms once per submap | | | |")
+    for k in (3, 5, 10):
+        times, cands, ok = [], [], 0
+        for q, pd in qs:
+            r = L.localize_test_query(q, pd, sd.volume_desc, protocols=("honest",), estimators=("vote",),
+                                      settings=L.get_settings("paper", k=k), vote=vote)[0]
+            times.append(r.time_s)
+            cands.append(r.num_correspondences)
+            ok += r.success()
+        print(f"| vote ({'likelihood' if vote.likelihood else 'inlier count'}) | – | {k} | {np.mean(cands):.0f} | – | "
+              f"{1000 * np.median(times):.0f} ms | {1000 * np.mean(times):.0f} ms | {ok}/{len(qs)} |")
 
 
 def main() -> None:
@@ -184,6 +230,7 @@ def main() -> None:
     outlier_sweep(max(3, frames // 2), args.quick)
     query_sweep(frames)
     chance_consensus(frames)
+    vote_sweep(max(3, frames // 2))
     if args.real:
         real_frames(args.world, args.preset, args.seed, args.checkpoint, frames)
     print(f"\ntotal {time.perf_counter() - t0:.0f} s")

@@ -16,15 +16,17 @@ Steps (each resumable, so a second run only re-evaluates):
 4. localisation of the held-out traversal's query images (:func:`mmn.localize.evaluate`) under
    both protocols -- ``honest`` (all top-K candidates, no ground truth) and ``paper`` (the authors'
    oracle filter) -- and every baseline (``oracle``, ``random``, ``sift_map``), all on the same
-   frames.
+   frames, with two estimators: ``vote`` (gravity-aware pose voting, :mod:`mmn.pose_voting`, with
+   the match likelihood beside the checkpoint) and ``magsac`` (PnP inside RANSAC).
 
 It prints a Table I-style table and writes, atomically, into ``--out`` (default
 ``runs/demo-<preset>-seed<N>`` under the current folder):
 
 * ``results.json``: ``{"protocols": {"honest": {...}, "paper": {...}, "oracle": {...},
   "random": {...}, "sift_map": {...}}, ...}``, each a :func:`mmn.localize.summarize` summary
-  (``success_rate`` at (10 m, 45 deg) in 0-1, ``median_t_m``, ``median_r_deg``, ``frames``, ...),
-  plus the retrieval recall and what was run;
+  (``success_rate`` at (10 m, 45 deg) in 0-1, ``median_t_m``, ``median_r_deg``, ``frames``, ...)
+  of the first estimator (``estimator``; every estimator's in ``by_estimator``), plus the
+  retrieval recall and what was run (``info``, with the vote estimator's priors in ``info.vote``);
 * ``records.json`` (one record per frame, protocol and estimator), ``table.md``,
   ``success_curves.png`` (the paper's Fig. 8) and ``recall.png`` (its Fig. 6).
 
@@ -50,6 +52,8 @@ from .errors import CheckpointError, ConfigError
 
 DEFAULT_PRESET = "small"
 DEFAULT_MAX_FRAMES = 100
+#: The first estimator's numbers are results.json's ``protocols``; every one is in ``by_estimator``.
+DEFAULT_ESTIMATORS = ("vote", "magsac")
 
 
 def default_out(preset: str, seed: int) -> Path:
@@ -122,7 +126,7 @@ def write_outputs(ev, out: Path, estimator: str | None = None) -> dict:
 
 def run_demo(preset: str = DEFAULT_PRESET, seed: int = 0, out=None, checkpoint=None, world_dir=None,
              dataset_dir=None, max_frames: int | None = DEFAULT_MAX_FRAMES, frame_stride: int | None = None,
-             estimators=("magsac",), protocols=None, k: int | None = None, settings: str | None = None,
+             estimators=DEFAULT_ESTIMATORS, protocols=None, k: int | None = None, settings: str | None = None,
              show_progress: bool | None = None, log=print) -> dict:
     """Everything :mod:`mmn.demo` describes; returns the ``results.json`` content."""
     import torch
@@ -159,9 +163,17 @@ def run_demo(preset: str = DEFAULT_PRESET, seed: int = 0, out=None, checkpoint=N
     if torch.get_num_threads() > 2:
         torch.set_num_threads(2)        # the kit's budget: 2 cores
     log(f"[demo] checkpoint {ckpt} (preset {model.config.preset}, D={model.config.descriptor_dim})")
+    likelihood = None
+    if any(e in L.PRIOR_ESTIMATORS for e in estimators):
+        from .pose_voting import checkpoint_likelihood, likelihood_path
+
+        likelihood = checkpoint_likelihood(ckpt, model)
+        log(f"[demo] vote estimator: match likelihood {likelihood_path(ckpt)}" if likelihood is not None else
+            f"[demo] vote estimator: no match likelihood beside the checkpoint (python -m mmn calibrate "
+            f"fits one); verifying by inlier count")
     ev = L.evaluate(info.root, model, protocols=tuple(protocols or L.ALL_PROTOCOLS),
                     estimators=tuple(estimators), settings=settings, k=k, frame_stride=stride,
-                    cache_dir=out / "descriptors", show_progress=show_progress)
+                    cache_dir=out / "descriptors", show_progress=show_progress, likelihood=likelihood)
     ev.info["checkpoint"] = str(ckpt)
     ev.info["data_time_s"] = t_data
     ev.info["total_time_s"] = time.perf_counter() - t0
@@ -175,9 +187,14 @@ def run_demo(preset: str = DEFAULT_PRESET, seed: int = 0, out=None, checkpoint=N
         f"@5 {rec[5]:.3f} (chance {ch[5]:.3f}), @10 {rec[10]:.3f} (chance {ch[10]:.3f})")
     honest = results["protocols"].get("honest") or {}
     if honest.get("frames_with_4_correct") is not None:
-        log(f"honest ceiling: {honest['frames_with_4_correct']} of {honest['frames']} images "
+        log(f"honest candidates: {honest['frames_with_4_correct']} of {honest['frames']} images "
             f"({100 * honest['frames_with_4_correct_rate']:.1f} %) have >= 4 correct matches among their "
-            f"top-{ev.info['settings']['k']} candidates; no outlier filter can localise the others")
+            f"top-{ev.info['settings']['k']} candidates (the most PnP-RANSAC can localise; vote also "
+            f"scores poses with every descriptor rank)")
+    if ev.info.get("vote"):
+        v = ev.info["vote"]
+        log(f"vote estimator priors: up direction from the query's INS roll and pitch; camera "
+            f"{v['camera_height_m']:.2f} m above the map's ground (measured on {', '.join(v['camera_height_from'])})")
     log(f"[demo] wrote {out / 'results.json'} and figures in {time.perf_counter() - t0:.0f} s")
     return results
 
@@ -208,8 +225,9 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
                    help=f"evaluate at most this many query images, evenly spaced (default {DEFAULT_MAX_FRAMES})")
     g.add_argument("--frame-stride", type=int, default=None, help="evaluate every n-th query image")
     g.add_argument("--all-frames", action="store_true", help="evaluate every query image")
-    ap.add_argument("--estimator", default="magsac",
-                    help="comma-separated PnP estimators: magsac (default), epnp (the paper's), or both")
+    ap.add_argument("--estimator", default=",".join(DEFAULT_ESTIMATORS),
+                    help="comma-separated estimators: vote (gravity-aware pose voting), magsac, epnp "
+                    f"(the paper's); the first is results.json's 'protocols' (default {','.join(DEFAULT_ESTIMATORS)})")
     ap.add_argument("--k", type=int, default=None, help="top-K candidates per patch (default: settings)")
     ap.add_argument("--settings", default=None, help="named localisation settings (mmn.localize.SETTINGS)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bars")

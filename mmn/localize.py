@@ -4,7 +4,7 @@ The paper's last stage (Sec. III-D and V): every SIFT patch of a query image is 
 nearest ISS volumes of the submap, and the camera pose is solved from these putative 2D-3D
 correspondences by PnP inside RANSAC. This module holds the pure, data-free core of that stage:
 
-* :func:`estimate_pose` — two robust estimators behind one call, returning a :class:`PoseResult`:
+* :func:`estimate_pose` — three robust estimators behind one call, returning a :class:`PoseResult`:
 
   - ``"epnp"``, the paper's: ``cv2.solvePnPRansac`` with ``SOLVEPNP_EPNP``, 5000 iterations, 8 px,
     confidence 0.99, no distortion (the authors' settings). It draws 5-point samples, so it needs
@@ -13,6 +13,12 @@ correspondences by PnP inside RANSAC. This module holds the pure, data-free core
     samples), SPRT verification and sigma-consensus local optimisation, then Levenberg-Marquardt
     refinement on the inliers (``cv2.solvePnPRefineLM``). Optionally a PROSAC sampler that tries
     the best-ranked matches first (``sampler="prosac"`` with an ``order``).
+
+  - ``"vote"``, gravity-aware pose voting (:mod:`mmn.pose_voting`): with the query's up direction
+    (its INS roll and pitch) and the camera's height above the map's ground, every candidate votes
+    for (heading, x, y); the peaks are verified with the checkpoint's match likelihood over every
+    descriptor rank. It needs a :class:`mmn.pose_voting.VotePrior`; :func:`evaluate` builds one
+    per query (:class:`VoteContext`).
 
   Degenerate input (fewer than 4 correspondences, coincident or collinear points, NaNs, an empty
   database) and solutions with too few inliers come back as a failed :class:`PoseResult` with a
@@ -54,6 +60,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from pathlib import Path
 from dataclasses import asdict, dataclass, field
 from typing import Any, Iterable, Mapping, Sequence
 
@@ -95,12 +102,17 @@ ESTIMATORS: dict[str, dict[str, Any]] = {
              "sampler": "uniform"},
     "magsac": {"iterations": 100_000, "reproj_px": 8.0, "confidence": 0.99, "min_inliers": 4,
                "sampler": "uniform", "refine_rounds": 3},
+    # gravity-aware pose voting (mmn.pose_voting): needs the query's up direction and the map's
+    # ground; 3 px is the kit's ground-truth rule, so a correct match is an inlier by definition
+    "vote": {"reproj_px": 3.0, "min_inliers": 4, "peaks": 50, "yaw_bins": 120, "cell_m": 1.5},
 }
+#: Estimators that need a :class:`mmn.pose_voting.VotePrior` (gravity, ground, camera height).
+PRIOR_ESTIMATORS = ("vote",)
 MIN_CORRESPONDENCES = 4  # PnP with a unique solution; also the paper's skip rule (< 4 pairs)
 
 # Failure codes of PoseResult.failure (grouped by the failure analysis).
 FAILURES = ("too_few_correspondences", "non_finite", "degenerate_3d", "degenerate_2d",
-            "no_solution", "too_few_inliers", "opencv_error")
+            "no_solution", "too_few_inliers", "opencv_error", "no_prior")
 
 
 # ================================================================================== pose errors
@@ -249,9 +261,14 @@ def estimator_config(estimator: str, **overrides) -> dict[str, Any]:
     conf = dict(ESTIMATORS[estimator])
     for k, v in overrides.items():
         if k not in conf:
+            if v is None:
+                continue
             raise ConfigError(f"estimator {estimator!r} has no option {k!r} (options: {sorted(conf)})")
         if v is not None:
             conf[k] = v
+    if estimator == "vote":
+        vote_config(conf)
+        return conf
     if conf["sampler"] not in ("uniform", "prosac"):
         raise ConfigError(f"sampler must be 'uniform' or 'prosac', got {conf['sampler']!r}")
     if estimator == "epnp" and conf["sampler"] != "uniform":
@@ -263,17 +280,30 @@ def estimator_config(estimator: str, **overrides) -> dict[str, Any]:
     return conf
 
 
+def vote_config(conf: Mapping[str, Any]):
+    """The :class:`mmn.pose_voting.VoteConfig` of an ``ESTIMATORS["vote"]``-style dict (checked)."""
+    from .pose_voting import VoteConfig
+
+    extra = {k: conf[k] for k in ("peaks", "yaw_bins", "cell_m") if k in conf}
+    return VoteConfig(reproj_px=float(conf["reproj_px"]), min_support=int(conf["min_inliers"]),
+                      **extra).check()
+
+
 def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray,
                   estimator: str = "magsac", *, reproj_px: float | None = None,
                   iterations: int | None = None, confidence: float | None = None,
                   min_inliers: int | None = None, sampler: str | None = None,
                   order: np.ndarray | None = None, refine_rounds: int | None = None,
-                  seed: int = 0) -> PoseResult:
+                  seed: int = 0, prior=None, patch_ids: np.ndarray | None = None,
+                  point_ids: np.ndarray | None = None, peaks: int | None = None,
+                  yaw_bins: int | None = None, cell_m: float | None = None) -> PoseResult:
     """Camera pose from putative 2D-3D correspondences by PnP inside RANSAC.
 
     ``points2d`` (N, 2) are undistorted pixels, ``points3d`` (N, 3) world (submap) points, ``K`` the
     3x3 pinhole matrix of the undistorted image. ``estimator`` is ``"epnp"`` (the paper's) or
-    ``"magsac"`` (see the module docstring); options left None take the values of
+    ``"magsac"`` (see the module docstring) or ``"vote"`` (gravity-aware pose voting,
+    :mod:`mmn.pose_voting`: needs ``prior``, a :class:`mmn.pose_voting.VotePrior`, and uses
+    ``patch_ids``/``point_ids`` to count one vote per patch and 3D point); options left None take the values of
     ``ESTIMATORS[estimator]``. ``order`` (indices, best match first, e.g. by descriptor distance)
     is used by ``sampler="prosac"`` (magsac only). ``seed`` makes the run reproducible: it seeds
     USAC's generator, and for EPnP (whose OpenCV RNG is fixed internally, ``cv2.setRNGSeed`` has no
@@ -282,9 +312,12 @@ def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray,
     Never raises on bad correspondences: degenerate input gives ``success=False`` with a ``failure``
     code (one of ``FAILURES``) and a ``reason``. Raises :class:`ConfigError` for bad options or K.
     """
-    conf = estimator_config(estimator, reproj_px=reproj_px, iterations=iterations,
-                            confidence=confidence, min_inliers=min_inliers, sampler=sampler,
-                            **({"refine_rounds": refine_rounds} if estimator == "magsac" else {}))
+    extra = ({"refine_rounds": refine_rounds} if estimator == "magsac" else
+             {"peaks": peaks, "yaw_bins": yaw_bins, "cell_m": cell_m} if estimator == "vote" else {})
+    conf = estimator_config(estimator, reproj_px=reproj_px, min_inliers=min_inliers,
+                            **({} if estimator == "vote" else
+                               {"iterations": iterations, "confidence": confidence, "sampler": sampler}),
+                            **extra)
     K = _check_K(K)
     t0 = time.perf_counter()
     p2, p3, bad = _prepare_points(points2d, points3d)
@@ -296,6 +329,8 @@ def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray,
 
     if bad:
         return fail(*bad)
+    if estimator == "vote":
+        return _estimate_vote(p2, p3, K, conf, prior, patch_ids, point_ids, t0, fail)
     if order is not None:
         order = np.asarray(order, np.int64).ravel()
         if len(order) != n or (n and not np.array_equal(np.sort(order), np.arange(n))):
@@ -334,6 +369,34 @@ def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray,
         result.success, result.failure = False, "too_few_inliers"
         result.reason = (f"best pose has {len(inliers)} inliers at {conf['reproj_px']:g} px, "
                          f"fewer than min_inliers={conf['min_inliers']}")
+    result.time_s = time.perf_counter() - t0
+    return result
+
+
+def _estimate_vote(p2, p3, K, conf, prior, patch_ids, point_ids, t0, fail) -> PoseResult:
+    from .pose_voting import vote_pose
+
+    n = len(p2)
+    if prior is None:
+        return fail("no_prior", "the vote estimator needs the query's up direction and the submap's "
+                    "ground (a mmn.pose_voting.VotePrior)")
+    degenerate = _degeneracy(p2, p3)
+    if degenerate:
+        return fail(*degenerate)
+    ids = []
+    for name, a in (("patch_ids", patch_ids), ("point_ids", point_ids)):
+        a = np.arange(n) if a is None else np.asarray(a, np.int64).ravel()
+        if len(a) != n:
+            raise ConfigError(f"{name} must have one entry per correspondence ({n}), got {len(a)}")
+        ids.append(a)
+    r = vote_pose(p2, p3, K, prior.gravity_image, prior.ground, prior.camera_height_m,
+                  patch_ids=ids[0], point_ids=ids[1], verifier=prior.verifier, config=vote_config(conf))
+    if r.T_image_world is None:
+        return fail(r.failure or "no_solution", r.reason)
+    T = r.T_image_world
+    result = PoseResult(r.failure is None, "vote", n, failure=r.failure, reason=r.reason, T_image_world=T,
+                        inliers=r.inliers, residuals_px=reprojection_residuals(T, p2, p3, K),
+                        iterations_bound=float(r.hypotheses))
     result.time_s = time.perf_counter() - t0
     return result
 
@@ -476,6 +539,16 @@ class Correspondences:
         return None if self.correct is None else int(self.correct.sum())
 
 
+def random_descriptors(num_patches: int, num_volumes: int, seed: int = 0, dim: int = 128, key: Any = 0):
+    """(patch, volume) random unit descriptors of the ``random`` baseline (``rng(seed, "random-descriptors", key)``)."""
+    g = rng(seed, "random-descriptors", key)
+    q = g.standard_normal((int(num_patches), int(dim)))
+    d = g.standard_normal((int(num_volumes), int(dim)))
+    q /= np.maximum(np.linalg.norm(q, axis=1, keepdims=True), 1e-12)
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    return q, d
+
+
 def random_topk(num_patches: int, num_volumes: int, k: int, seed: int = 0, dim: int = 128,
                 key: Any = 0):
     """Top-``k`` (indices, squared distances) of random unit descriptors: the lower-bound baseline.
@@ -483,11 +556,7 @@ def random_topk(num_patches: int, num_volumes: int, k: int, seed: int = 0, dim: 
     Descriptors are drawn i.i.d. on the ``dim``-sphere for patches and volumes from
     ``rng(seed, "random-descriptors", key)``; ``key`` (e.g. the frame index) makes frames differ.
     """
-    g = rng(seed, "random-descriptors", key)
-    q = g.standard_normal((int(num_patches), int(dim)))
-    d = g.standard_normal((int(num_volumes), int(dim)))
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    q, d = random_descriptors(num_patches, num_volumes, seed, dim, key)
     if num_patches == 0 or num_volumes == 0:
         kk = 0 if num_volumes == 0 else min(int(k), int(num_volumes))
         return np.zeros((int(num_patches), kk), np.int64), np.zeros((int(num_patches), kk))
@@ -666,12 +735,13 @@ class FrameRecord:
 def localize_frame(corr: Correspondences, K: np.ndarray, estimator: str = "magsac", *,
                    T_world_camera_true: np.ndarray | None = None,
                    G_camera_image: np.ndarray = G_CAMERA_IMAGE, use_order: bool | None = None,
-                   seed: int = 0, frame: Mapping[str, Any] | None = None,
+                   seed: int = 0, frame: Mapping[str, Any] | None = None, prior=None,
                    **estimator_options) -> FrameRecord:
     """Localise one query from its correspondences and measure the result against the truth.
 
     ``use_order`` passes ``corr.order`` to the estimator (needed for ``sampler="prosac"``; the
     default uses it exactly then). ``estimator_options`` override ``ESTIMATORS[estimator]``.
+    ``prior`` (a :class:`mmn.pose_voting.VotePrior`) is what ``estimator="vote"`` needs.
     """
     meta = dict(frame or {})
     if corr.skipped:
@@ -681,6 +751,9 @@ def localize_frame(corr: Correspondences, K: np.ndarray, estimator: str = "magsa
     sampler = estimator_options.get("sampler") or ESTIMATORS.get(estimator, {}).get("sampler")
     if use_order is None:
         use_order = sampler == "prosac"
+    if estimator in PRIOR_ESTIMATORS:
+        estimator_options = dict(estimator_options, prior=prior, patch_ids=corr.patch_idx,
+                                 point_ids=corr.volume_idx)
     res = estimate_pose(corr.points2d, corr.points3d, K, estimator,
                         order=corr.order if use_order else None, seed=seed, **estimator_options)
     rec = FrameRecord(corr.protocol, estimator, "localised" if res.success else "failed", meta,
@@ -977,6 +1050,9 @@ class LocalizationSettings:
     def estimator_options(self, estimator: str, K: np.ndarray) -> dict:
         opts = {"reproj_px": self.reproj_for(K), "iterations": self.iterations,
                 "min_inliers": self.min_inliers}
+        if estimator in PRIOR_ESTIMATORS:       # its own 3 px default; no RANSAC iterations
+            opts = {"reproj_px": None if self.reproj_px is None else opts["reproj_px"],
+                    "min_inliers": self.min_inliers}
         if estimator == "magsac":
             opts["sampler"] = self.sampler
         return {k: v for k, v in opts.items() if v is not None}
@@ -1308,7 +1384,8 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
              protocols: Sequence[str] = ALL_PROTOCOLS, estimators: Sequence[str] = ("magsac",),
              settings: str | LocalizationSettings | Mapping | None = None, k: int | None = None,
              frame_stride: int = 1, seed: int = 0, cache_dir=None, sift_map: SiftMapConfig | None = None,
-             show_progress: bool | None = None, on_frame=None) -> Evaluation:
+             show_progress: bool | None = None, on_frame=None, likelihood=None,
+             gravity_noise_deg: float = 0.0) -> Evaluation:
     """Localise every evaluated query image of the test data under every protocol and estimator.
 
     ``dataset_root``: a built dataset (:func:`mmn.dataset.ensure_dataset`); ``model``: a loaded
@@ -1323,6 +1400,13 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
     Degenerate frames never raise: an image without keypoints or a submap without volumes gives
     recorded failures (``too_few_correspondences``) for every protocol. ``on_frame(records)`` is
     called after each frame (for live displays).
+
+    The ``vote`` estimator (:mod:`mmn.pose_voting`) also reads each submap's ground from the world's
+    maps and the rig's camera height from the mapping traversals' maps; ``likelihood`` (a
+    :class:`mmn.pose_voting.MatchLikelihood` or its JSON file, e.g. the checkpoint's
+    :func:`mmn.pose_voting.checkpoint_likelihood`) verifies its honest and random poses with every
+    descriptor rank (None: by inlier count); ``gravity_noise_deg`` simulates an IMU's tilt error
+    (:class:`VoteContext`).
     """
     import time as _time
 
@@ -1342,6 +1426,24 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
     info_ds = DatasetInfo(dataset_root)
     units = evaluation_submaps(dataset_root, traversal)
     world = World(info_ds.world_path) if "sift_map" in protocols else None
+    use_vote = any(e in PRIOR_ESTIMATORS for e in estimators)
+    vote_info = None
+    if likelihood is not None and not hasattr(likelihood, "log_lr"):
+        from .pose_voting import MatchLikelihood
+
+        likelihood = MatchLikelihood.load(likelihood)
+    if use_vote:
+        test_run = info_ds.meta["world"].get("test_run")
+        mapping_runs = [r for r in info_ds.meta["world"]["runs"] if r not in {u[0] for u in units}] or \
+            [r for r in info_ds.meta["world"]["runs"] if r != test_run]
+        camera_height = rig_camera_height(info_ds.world_path, mapping_runs)
+        vote_info = {"camera_height_m": camera_height, "camera_height_from": mapping_runs[:1],
+                     "gravity": "the query's INS roll and pitch (no heading, no position)",
+                     "verification": ("match likelihood of every descriptor rank (honest, random); inlier "
+                                      "count (paper, oracle, sift_map)") if likelihood is not None
+                     else "inlier count among the candidates (no match likelihood given)",
+                     "likelihood": None if likelihood is None else likelihood.source,
+                     "gravity_noise_deg": float(gravity_noise_deg)}
     t_start = _time.perf_counter()
     records: list[FrameRecord] = []
     done_submaps = []
@@ -1363,10 +1465,12 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
             smap = build_sift_map(world, sd.run, sd.submap, sd.points3d, sd.queries[0].image_size,
                                   sd.queries[0].points3d_true, config=sift_map)
             timing["sift_map_s"] += _time.perf_counter() - t0
+        vote = (VoteContext(submap_ground(info_ds.world_path, sd.run, sd.submap), camera_height, likelihood,
+                            gravity_noise_deg) if use_vote else None)
         for q, pd in zip(sd.queries, sd.patch_desc):
             frame_recs = localize_test_query(q, pd, sd.volume_desc, protocols=protocols,
                                              estimators=estimators, settings=cfg, seed=seed,
-                                             sift_map=smap)
+                                             sift_map=smap, vote=vote)
             timing["pnp_s"] += sum(r.time_s for r in frame_recs)
             records.extend(frame_recs)
             bar.update(1)
@@ -1383,6 +1487,7 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
             "protocols": list(protocols), "estimators": list(estimators), "settings": cfg.to_dict(),
             "reference_pose": "INS pose of the query in the submap frame (as the paper)",
             "sift_map": asdict(sift_map or SiftMapConfig()) if "sift_map" in protocols else None,
+            "vote": vote_info,
             "model": {"descriptor_dim": int(model.config.descriptor_dim), "preset": model.config.preset},
             "seed": int(seed), "time_s": _time.perf_counter() - t_start, "timing_s": timing}
     return Evaluation(records=records, recall=recall, info=info)
@@ -1391,11 +1496,15 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
 def localize_test_query(query, patch_desc: np.ndarray, volume_desc: np.ndarray, *,
                         protocols: Sequence[str] = ALL_PROTOCOLS, estimators: Sequence[str] = ("magsac",),
                         settings: str | LocalizationSettings | None = None, seed: int = 0,
-                        sift_map: SiftMap | None = None) -> list[FrameRecord]:
+                        sift_map: SiftMap | None = None, vote: VoteContext | None = None) -> list[FrameRecord]:
     """One :class:`mmn.dataset.TestQuery` through every protocol and estimator -> frame records.
 
     Retrieval: top-K of the patch descriptors among the submap's volume descriptors (squared L2),
-    the same for every protocol that uses it. ``sift_map`` is needed for the ``sift_map`` protocol.
+    the same for every protocol that uses it. ``sift_map`` is needed for the ``sift_map`` protocol,
+    ``vote`` (the submap's :class:`VoteContext`) for the ``vote`` estimator: the query's up
+    direction comes from its INS attitude (roll and pitch only, what an IMU measures); with a match
+    likelihood, ``honest`` and ``random`` poses are verified with every descriptor rank of their
+    own descriptors, the other protocols by their inlier count.
     """
     cfg = get_settings(settings)
     kp2d = query.keypoints[:, :2] if len(query.keypoints) else np.zeros((0, 2))
@@ -1434,10 +1543,107 @@ def localize_test_query(query, patch_desc: np.ndarray, volume_desc: np.ndarray, 
             opts = cfg.estimator_options(est, query.K)
             if protocol not in HONEST_PROTOCOLS:
                 opts.pop("min_inliers", None)
+            prior = None
+            if est in PRIOR_ESTIMATORS and vote is not None:
+                prior = vote.prior(query, patch_desc if protocol == "honest" else None, volume_desc,
+                                   random_key=query.image_id if protocol == "random" else None, seed=seed)
             out.append(localize_frame(corr, query.K, est, T_world_camera_true=query.T_submap_camera,
                                       seed=derive_seed(seed, "pnp", protocol, query.image_id) % (2**31),
-                                      frame=meta, **opts))
+                                      frame=meta, prior=prior, **opts))
     return out
+
+
+@dataclass
+class VoteContext:
+    """What the ``vote`` estimator needs about one test submap (see :mod:`mmn.pose_voting`).
+
+    ``ground`` the submap's :class:`mmn.pose_voting.GroundModel` (from the ground points the map
+    builder removed), ``camera_height_m`` the camera's height above the ground (measured on the
+    mapping traversals, :func:`rig_camera_height`), ``likelihood`` the checkpoint's
+    :class:`mmn.pose_voting.MatchLikelihood` (None: verify by inlier count).
+    ``gravity_noise_deg`` tilts each query's up direction by that angle about a random horizontal
+    axis (seeded per image): how an IMU's error would affect the estimator.
+    """
+
+    ground: Any
+    camera_height_m: float
+    likelihood: Any = None
+    gravity_noise_deg: float = 0.0      # tilt the measured up direction this much (an IMU's error)
+
+    def prior(self, query, patch_desc=None, volume_desc=None, random_key=None, seed: int = 0):
+        """The :class:`mmn.pose_voting.VotePrior` of ``query``; a verifier from ``patch_desc`` (the
+        query's descriptors) or from the random baseline's descriptors drawn with ``random_key``."""
+        from .pose_voting import RankVerifier, VotePrior, gravity_in_image
+        from .retrieval import pairwise_sq_distances
+
+        R_submap_image = np.asarray(query.T_submap_camera)[:3, :3] @ G_CAMERA_IMAGE[:3, :3]
+        gravity = gravity_in_image(R_submap_image, self.ground.E[2])
+        if self.gravity_noise_deg:
+            from .pose_voting import _axis_rotation
+
+            axis = np.cross(gravity, rng(seed, "gravity-noise", query.image_id).normal(size=3))
+            gravity = _axis_rotation(axis, math.radians(self.gravity_noise_deg)) @ gravity
+        verifier = None
+        kp = query.keypoints[:, :2] if len(query.keypoints) else np.zeros((0, 2))
+        M = len(query.points3d)
+        if self.likelihood is not None and len(kp) and M:
+            if random_key is not None:
+                q, d = random_descriptors(len(kp), M, seed=seed, key=random_key)
+                dist = pairwise_sq_distances(q, d)
+            elif patch_desc is not None and volume_desc is not None and len(patch_desc) == len(kp):
+                dist = pairwise_sq_distances(patch_desc, volume_desc)
+            else:
+                dist = None
+            if dist is not None:
+                verifier = RankVerifier.from_distances(kp, query.points3d, dist, self.likelihood,
+                                                       query.image_size)
+        return VotePrior(gravity, self.ground, self.camera_height_m, verifier)
+
+
+def submap_ground(world_path, run: str, submap: int):
+    """The :class:`mmn.pose_voting.GroundModel` of a map's submap (its removed ground points)."""
+    from .errors import DataFormatError
+    from .lidar_map import load_map
+    from .pose_voting import GroundModel
+
+    lmap = load_map(Path(world_path) / "maps" / run)
+    sm = lmap.load_submap(int(submap), ground=True)
+    if sm.ground_points is None or not len(sm.ground_points):
+        raise DataFormatError(f"submap {submap} has no ground points (the vote estimator needs them)",
+                              lmap.path / "index.json")
+    return GroundModel.from_points(sm.ground_points, sm.up, source=str(lmap.path))
+
+
+def rig_camera_height(world_path, runs: Sequence[str], max_submaps: int = 2) -> float:
+    """Median height of the cameras above the ground, measured on the first submaps of ``runs``.
+
+    A constant of the rig (its mounting height), measured on the mapping traversals' own maps and
+    INS poses, never on the traversal being localised.
+    """
+    from .errors import DataFormatError
+    from .lidar_map import load_map
+    from .pose_voting import GroundModel, camera_height_above_ground
+
+    heights = []
+    for run in runs:
+        lmap = load_map(Path(world_path) / "maps" / run)
+        for i in range(min(int(max_submaps), len(lmap))):
+            sm = lmap.load_submap(i, ground=True)
+            if sm.ground_points is None or len(sm.ground_points) < 3:
+                continue
+            ground = GroundModel.from_points(sm.ground_points, sm.up)
+            for cam in sm.cameras:
+                if len(sm.cameras[cam]):
+                    centres = lmap.camera_poses(i, cam)[:, :3, 3]
+                    heights.append(camera_height_above_ground(centres, ground))
+        if heights:
+            break
+    h = np.concatenate(heights) if heights else np.zeros(0)
+    h = h[np.isfinite(h)]
+    if not len(h):
+        raise DataFormatError(f"no camera above mapped ground in the first submaps of {list(runs)}",
+                              Path(world_path) / "maps")
+    return float(np.median(h))
 
 
 # ============================================================================== synthetic frames
@@ -1579,7 +1785,12 @@ def build_parser(prog: str | None = None):
     ap.add_argument("--seed", type=int, default=0, help="world seed (with --preset)")
     ap.add_argument("--checkpoint", default=None, help="MatchNet checkpoint (default: the shipped one)")
     ap.add_argument("--k", type=int, default=None, help="top-K candidates per patch (default 5)")
-    ap.add_argument("--estimator", default="magsac", help="comma-separated: magsac, epnp (default magsac)")
+    ap.add_argument("--estimator", default="magsac",
+                    help="comma-separated: magsac, epnp, vote (gravity-aware pose voting; default magsac)")
+    ap.add_argument("--likelihood", default=None,
+                    help="vote's match likelihood file (default: the one beside the checkpoint, if any)")
+    ap.add_argument("--gravity-noise-deg", type=float, default=0.0,
+                    help="vote: tilt each query's up direction by this angle (an IMU's error; default 0)")
     ap.add_argument("--protocols", default=",".join(ALL_PROTOCOLS),
                     help=f"comma-separated subset of {','.join(ALL_PROTOCOLS)} (default all)")
     ap.add_argument("--settings", default=None, help=f"named localisation settings: {', '.join(SETTINGS)}")
@@ -1607,13 +1818,20 @@ def main(argv=None, prog: str | None = None) -> int:
     protocols = tuple(p.strip() for p in args.protocols.split(",") if p.strip())
     estimators = tuple(e.strip() for e in args.estimator.split(",") if e.strip())
     info = resolve_dataset(args.path, args.preset, args.seed)
-    model, _ = load_checkpoint(resolve_checkpoint(args.checkpoint))
+    ckpt = resolve_checkpoint(args.checkpoint)
+    model, _ = load_checkpoint(ckpt)
     if torch.get_num_threads() > 2:
         torch.set_num_threads(2)
+    likelihood = args.likelihood
+    if likelihood is None and any(e in PRIOR_ESTIMATORS for e in estimators):
+        from .pose_voting import checkpoint_likelihood
+
+        likelihood = checkpoint_likelihood(ckpt, model)
     out = Path(args.out) if args.out else Path("runs") / f"evaluate-{info.world_path.name}"
     ev = evaluate(info.root, model, traversal=args.traversal, protocols=protocols, estimators=estimators,
                   settings=args.settings, k=args.k, frame_stride=args.frame_stride,
-                  cache_dir=out / "descriptors", show_progress=False if args.no_progress else None)
+                  cache_dir=out / "descriptors", show_progress=False if args.no_progress else None,
+                  likelihood=likelihood, gravity_noise_deg=args.gravity_noise_deg)
     write_outputs(ev, out)
     for e in ev.estimators:
         print(f"\n{e}, top-{ev.info['settings']['k']}, {ev.info['frames_evaluated']} of "

@@ -16,7 +16,7 @@ from mmn import dataset as D
 from mmn import demo
 from mmn import localize as L
 from mmn import train as T
-from mmn.errors import CheckpointError, MissingFileError, MMNWarning
+from mmn.errors import CheckpointError, ConfigError, MissingFileError, MMNWarning
 
 from test_retrieval import demo_dataset, untrained_model
 
@@ -77,14 +77,20 @@ def test_results_json_shape(demo_run):
     assert "honest" in log and "SIFT map" in log and "oracle" in log
     assert f"evaluating {n} of" in log
     records = json.loads((out / "records.json").read_text())
-    assert len(records) == 5 * n
+    assert on_disk["estimator"] == "vote" and set(on_disk["by_estimator"]) == set(demo.DEFAULT_ESTIMATORS)
+    assert len(records) == 5 * n * len(demo.DEFAULT_ESTIMATORS)
     assert not list(out.glob(".*.tmp*"))        # nothing half-written
-    # the honest ceiling: frames whose top-K candidates hold >= 4 correct matches, from the records
+    # frames whose top-K candidates hold >= 4 correct matches, from the records
     honest = on_disk["protocols"]["honest"]
-    reachable = sum(r["num_correct"] >= 4 for r in records if r["protocol"] == "honest")
+    reachable = sum(r["num_correct"] >= 4 for r in records if r["protocol"] == "honest"
+                    and r["estimator"] == "vote")
     assert honest["frames_with_4_correct"] == reachable
     assert honest["frames_with_4_correct_rate"] == pytest.approx(reachable / n)
-    assert f"honest ceiling: {reachable} of {n} images" in log
+    assert f"honest candidates: {reachable} of {n} images" in log
+    # the vote estimator's priors are recorded: the rig's camera height, measured on mapping runs
+    vote = on_disk["info"]["vote"]
+    assert 0.5 < vote["camera_height_m"] < 3.0
+    assert on_disk["info"]["traversal"] not in vote["camera_height_from"]
 
 
 def test_demo_mines_only_the_held_out_traversal(info, checkpoint, tmp_path, monkeypatch):
@@ -108,7 +114,13 @@ def test_demo_mines_only_the_held_out_traversal(info, checkpoint, tmp_path, monk
 def test_oracle_localises_against_ground_truth(demo_run, info):
     """Ground-truth pairs must localise: frames with enough of them succeed, precisely."""
     out, results, _ = demo_run
-    records = [L.FrameRecord.from_dict(r) for r in json.loads((out / "records.json").read_text())]
+    all_records = [L.FrameRecord.from_dict(r) for r in json.loads((out / "records.json").read_text())]
+    for estimator in demo.DEFAULT_ESTIMATORS:
+        _check_oracle([r for r in all_records if r.estimator == estimator],
+                      results["by_estimator"][estimator]["oracle"])
+
+
+def _check_oracle(records, oracle_summary):
     oracle = [r for r in records if r.protocol == "oracle"]
     enough = [r for r in oracle if r.frame["num_gt_pairs"] >= 8]
     assert len(enough) >= 3
@@ -116,7 +128,7 @@ def test_oracle_localises_against_ground_truth(demo_run, info):
     assert np.median([r.t_m for r in enough if r.success()]) < 1.0
     few = [r for r in oracle if r.frame["num_gt_pairs"] < 4]
     assert all(r.failure == "too_few_correspondences" for r in few)
-    assert results["protocols"]["oracle"]["success_rate"] >= 0.5
+    assert oracle_summary["success_rate"] >= 0.5
     # the paper protocol only ever uses true pairs, so it never does better than the oracle
     paper = {r.frame["image_id"]: r for r in records if r.protocol == "paper"}
     for r in oracle:
@@ -176,7 +188,7 @@ def test_empty_database_and_image_without_keypoints_through_the_driver(info, tmp
     root, units = _degenerate_copy(info, tmp_path)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", MMNWarning)
-        ev = L.evaluate(root, untrained_model(), frame_stride=12, estimators=("magsac", "epnp"),
+        ev = L.evaluate(root, untrained_model(), frame_stride=12, estimators=("magsac", "epnp", "vote"),
                         settings=FAST, show_progress=False)
     assert ev.info["frames_evaluated"] > 0
     empty_db = [r for r in ev.records if r.frame["submap"] == units[0]["submap"]]
@@ -184,7 +196,7 @@ def test_empty_database_and_image_without_keypoints_through_the_driver(info, tmp
     assert all(r.status in ("failed", "skipped") for r in empty_db)
     assert {r.failure for r in empty_db} <= {"too_few_correspondences", "skipped"}
     no_kp = [r for r in ev.records if r.frame["submap"] == units[1]["submap"] and r.frame["num_patches"] == 0]
-    assert len(no_kp) == 2 * len(L.ALL_PROTOCOLS)
+    assert len(no_kp) == 3 * len(L.ALL_PROTOCOLS)
     assert all(r.status in ("failed", "skipped") for r in no_kp)
     json.dumps(ev.results(), allow_nan=False)
 
@@ -199,6 +211,38 @@ def test_evaluate_cli_writes_results(info, checkpoint, tmp_path, capsys):
     assert "wrote" in capsys.readouterr().out
     with pytest.raises(MissingFileError):
         L.main([str(tmp_path / "nothing"), "--checkpoint", str(checkpoint)])
+
+
+def test_calibrate_then_vote_through_the_cli(info, checkpoint, tmp_path, capsys):
+    """python -m mmn calibrate fits on the mapping traversals only; evaluate's vote then uses it."""
+    from mmn import pose_voting as V
+
+    lik_file = tmp_path / "lik.json"
+    assert V.main([str(info.root), "--checkpoint", str(checkpoint), "--frame-stride", "4",
+                   "--out", str(lik_file), "--no-progress"]) == 0
+    lik = V.MatchLikelihood.load(lik_file)
+    test_run = info.meta["world"]["test_run"]
+    assert lik.pairs >= 50 and all(run != test_run for run, _ in lik.source["submaps"])
+    # found beside a checkpoint, ignored (with a warning) for other weights
+    ck = tmp_path / "c.pt"
+    shutil.copy(checkpoint, ck)
+    shutil.copy(lik_file, V.likelihood_path(ck))
+    model, _ = T.load_checkpoint(ck)
+    assert V.checkpoint_likelihood(ck, model).log_lr == lik.log_lr
+    with pytest.warns(MMNWarning, match="fitted for weights"):
+        assert V.checkpoint_likelihood(ck, untrained_model()) is None
+    assert V.checkpoint_likelihood(tmp_path / "none.pt") is None
+    with pytest.raises(ConfigError):
+        V.fit_match_likelihood(untrained_model(), info.root, traversal=test_run)
+    out = tmp_path / "ev"
+    assert L.main([str(info.root), "--checkpoint", str(checkpoint), "--protocols", "honest,random,oracle",
+                   "--estimator", "vote", "--likelihood", str(lik_file), "--frame-stride", "24",
+                   "--out", str(out), "--no-progress"]) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["estimator"] == "vote" and res["info"]["vote"]["likelihood"]["traversal"] == "mapping"
+    recs = json.loads((out / "records.json").read_text())
+    assert {r["estimator"] for r in recs} == {"vote"}
+    assert all(r["failure"] != "no_prior" for r in recs)
 
 
 def test_demo_needs_a_checkpoint(tmp_path, monkeypatch):

@@ -1,0 +1,178 @@
+"""Gravity-aware pose voting (mmn.pose_voting) and the ``vote`` estimator of mmn.localize."""
+
+import json
+
+import numpy as np
+import pytest
+
+from mmn import localize as L
+from mmn import pose_voting as V
+from mmn.errors import ConfigError, DataFormatError, MissingFileError
+
+
+def _errors(R, c, st):
+    t = float(np.linalg.norm(c - st.centre))
+    r = float(np.degrees(np.arccos(np.clip((np.trace(R.T @ st.R_world_image) - 1) / 2, -1, 1))))
+    return t, r
+
+
+def test_gravity_in_image_ignores_heading_and_position():
+    g = np.random.default_rng(0)
+    up = g.normal(size=3)
+    up /= np.linalg.norm(up)
+    E = V.gravity_aligned_basis(up)
+    assert np.allclose(E @ E.T, np.eye(3)) and np.allclose(E[2], up) and np.linalg.det(E) > 0
+    R = V._axis_rotation(g.normal(size=3), 0.7)
+    turned = E.T @ V.yaw_rotation(1.3) @ E @ R           # the same camera turned about the up axis
+    assert np.allclose(V.gravity_in_image(R, up), V.gravity_in_image(turned, up))
+    assert np.allclose(R @ V.gravity_in_image(R, up), up)
+    for gvec in (g.normal(size=3), np.array([0, 0, 1.0]), np.array([0, 0, -2.0])):
+        assert np.allclose(V.rotation_to_z(gvec) @ (gvec / np.linalg.norm(gvec)), [0, 0, 1])
+
+
+def test_ground_model_heights_holes_and_bad_input():
+    up = np.array([0.0, 0.0, 1.0])
+    x, y = np.meshgrid(np.arange(0, 20, 0.25), np.arange(0, 10, 0.25), indexing="ij")
+    pts = np.c_[x.ravel(), y.ravel(), 0.1 * x.ravel() + 2.0]
+    hole = (np.abs(pts[:, 0] - 10) < 1.0) & (np.abs(pts[:, 1] - 5) < 1.0)     # a 2 m gap, filled
+    gm = V.GroundModel.from_points(pts[~hole], up, cell_m=1.0)
+    q = np.array([[3.5, 4.5], [10.2, 5.1], [19.5, 0.5]])
+    assert np.allclose(gm.height_at(q), 0.1 * np.floor(q[:, 0]) + 2.0 + 0.1 * 0.4, atol=0.1)
+    assert np.isnan(gm.height_at(np.array([[100.0, 100.0], [-50.0, 0.0]]))).all()   # off the map
+    cams = np.c_[q, gm.height_at(q) + 1.35]
+    assert np.allclose(V.camera_height_above_ground(cams, gm), 1.35)
+    with pytest.raises(DataFormatError):
+        V.GroundModel.from_points(np.full((5, 3), np.nan), up)
+    with pytest.raises(ConfigError):
+        V.gravity_aligned_basis([0, 0, 0])
+
+
+@pytest.mark.parametrize("outlier_ratio", [0.0, 0.5, 0.9, 0.95, 0.99])
+def test_vote_recovers_the_pose_at_any_outlier_ratio(outlier_ratio):
+    for seed in range(3):
+        n_in = 40
+        n_out = int(round(n_in * outlier_ratio / (1 - outlier_ratio)))
+        st = V.synthetic_street(seed, n_in, n_out)
+        r = V.vote_pose(st.points2d, st.points3d, st.K, st.gravity_image, st.ground, st.camera_height_m)
+        assert r.failure is None, r.reason
+        t, rot = _errors(r.R_world_image, r.centre, st)
+        assert t < 0.5 and rot < 2.0, (outlier_ratio, seed, t, rot)
+        # the inliers are the correct matches
+        assert st.correct[r.inliers].mean() > 0.9 and st.correct[r.inliers].sum() >= 0.8 * n_in
+
+
+def test_vote_is_deterministic_and_pure_outliers_are_not_localised():
+    st = V.synthetic_street(4, 40, 400)
+    a = V.vote_pose(st.points2d, st.points3d, st.K, st.gravity_image, st.ground, st.camera_height_m)
+    b = V.vote_pose(st.points2d, st.points3d, st.K, st.gravity_image, st.ground, st.camera_height_m)
+    assert np.array_equal(a.inliers, b.inliers) and np.allclose(a.centre, b.centre)
+    bad = V.synthetic_street(5, 0, 800)
+    r = V.vote_pose(bad.points2d, bad.points3d, bad.K, bad.gravity_image, bad.ground, bad.camera_height_m,
+                    config=V.VoteConfig(min_support=6))
+    assert r.failure in ("too_few_inliers", "no_solution")
+
+
+def test_one_vote_per_patch_and_point_stops_a_hub_point_winning():
+    """A 3D point that is every patch's candidate must not outvote the correct matches."""
+    st = V.synthetic_street(6, 25, 200)
+    hub = st.map_points[0]
+    p2 = np.r_[st.points2d, np.random.default_rng(0).uniform(0, 288, (600, 2))]
+    p3 = np.r_[st.points3d, np.repeat(hub[None], 600, 0)]
+    point = np.r_[np.arange(len(st.points3d)), np.full(600, len(st.points3d))]
+    r = V.vote_pose(p2, p3, st.K, st.gravity_image, st.ground, st.camera_height_m, point_ids=point)
+    t, rot = _errors(r.R_world_image, r.centre, st)
+    assert t < 0.5 and rot < 2.0
+
+
+def _verifier_for(st, informative=True, seed=0):
+    """Rank quantiles where each correct match ranks its true point high (or everything at chance)."""
+    g = np.random.default_rng(seed)
+    P, M = len(st.points2d), len(st.points3d)
+    q = g.uniform(0, 1, (P, M)).astype(np.float32)
+    rows = np.flatnonzero(st.correct)
+    if informative:
+        q[rows, rows] = g.uniform(0, 0.01, len(rows))
+    lik = V.MatchLikelihood.fit(np.r_[g.uniform(0, 0.01, 500), g.uniform(0, 1, 100)])
+    return V.RankVerifier.from_quantiles(st.points2d, st.points3d, q, lik, st.image_size), lik
+
+
+def test_rank_verifier_prefers_the_true_pose():
+    st = V.synthetic_street(7, 30, 270)
+    ver, lik = _verifier_for(st)
+    assert lik.expected_chance_score() < 0 < max(lik.log_lr)
+    s_true, sup = ver.score(st.R_world_image, st.centre, st.K, 3.0)
+    s_off, _ = ver.score(st.R_world_image, st.centre + [2.0, 1.0, 0.0], st.K, 3.0)
+    assert s_true > s_off and len(sup) >= 20
+    assert np.isin(sup[:, 0], np.flatnonzero(st.correct)).mean() > 0.9
+    r = V.vote_pose(st.points2d, st.points3d, st.K, st.gravity_image, st.ground, st.camera_height_m,
+                    verifier=ver)
+    t, rot = _errors(r.R_world_image, r.centre, st)
+    assert r.failure is None and t < 0.5 and rot < 2.0
+
+
+def test_rank_quantiles_and_likelihood_file(tmp_path):
+    d = np.array([[0.3, 0.1, 0.2, 0.9], [1.0, 2.0, 0.5, 0.0]])
+    q = V.rank_quantiles(d)
+    assert np.allclose(q * 4 - 0.5, [[2, 0, 1, 3], [2, 3, 1, 0]])
+    lik = V.MatchLikelihood.fit(np.random.default_rng(0).beta(0.3, 3, 2000), source={"dataset": "x"})
+    path = lik.save(tmp_path / "m.likelihood.json")
+    back = V.MatchLikelihood.load(path)
+    assert back.edges == lik.edges and np.allclose(back.log_lr, lik.log_lr) and back.source == {"dataset": "x"}
+    assert back(np.array([0.0005, 0.9]))[0] > 0 > back(np.array([0.0005, 0.9]))[1]
+    with pytest.raises(MissingFileError):
+        V.MatchLikelihood.load(tmp_path / "none.json")
+    for text in ("{", json.dumps({"format": "other"}),
+                 json.dumps({"format": V.LIKELIHOOD_FORMAT, "edges": [0, 0.5], "log_lr": [1.0]})):
+        (tmp_path / "bad.json").write_text(text)
+        with pytest.raises(DataFormatError, match="bad.json"):
+            V.MatchLikelihood.load(tmp_path / "bad.json")
+    with pytest.raises(DataFormatError):
+        V.MatchLikelihood.fit(np.zeros(10))                    # too few pairs to fit
+    assert V.likelihood_path("data/checkpoints/x.pt").name == "x.likelihood.json"
+
+
+def test_vote_estimator_through_estimate_pose_and_localize_frame():
+    st = V.synthetic_street(8, 40, 760)
+    prior = V.VotePrior(st.gravity_image, st.ground, st.camera_height_m)
+    res = L.estimate_pose(st.points2d, st.points3d, st.K, "vote", prior=prior)
+    assert res.success and res.estimator == "vote"
+    T = res.T_world_camera()
+    assert np.linalg.norm(T[:3, 3] - st.centre) < 0.5
+    assert np.all(res.residuals_px[res.inliers] < 3.0)
+    # no prior, too few, collinear: recorded failures, never exceptions
+    assert L.estimate_pose(st.points2d, st.points3d, st.K, "vote").failure == "no_prior"
+    assert L.estimate_pose(st.points2d[:3], st.points3d[:3], st.K, "vote",
+                           prior=prior).failure == "too_few_correspondences"
+    line = np.c_[np.linspace(1, 9, 50), np.zeros(50), np.zeros(50)]
+    assert L.estimate_pose(st.points2d[:50], line, st.K, "vote", prior=prior).failure == "degenerate_3d"
+    with pytest.raises(ConfigError):
+        L.estimate_pose(st.points2d, st.points3d, st.K, "vote", prior=prior, peaks=0)
+    with pytest.raises(ConfigError):
+        L.estimate_pose(st.points2d, st.points3d, st.K, "vote", prior=prior, patch_ids=np.arange(3))
+    # localize_frame hands the correspondence ids and the prior over
+    n = len(st.points2d)
+    corr = L.Correspondences("honest", st.points2d, st.points3d, np.arange(n), np.arange(n), np.zeros(n, int),
+                             np.full(n, np.nan), np.arange(n), correct=st.correct)
+    T_true = L.camera_pose_from_pnp(np.linalg.inv(np.block([[st.R_world_image, st.centre[:, None]],
+                                                            [np.zeros((1, 3)), np.ones((1, 1))]])))
+    rec = L.localize_frame(corr, st.K, "vote", T_world_camera_true=T_true, prior=prior)
+    assert rec.status == "localised" and rec.t_m < 0.5 and rec.r_deg < 2.0
+    assert rec.num_correct_inliers >= 30
+    json.dumps(rec.to_dict(), allow_nan=False)
+
+
+def test_vote_context_gravity_from_the_attitude_and_its_noise():
+    from types import SimpleNamespace
+
+    st = V.synthetic_street(9, 20, 20)
+    T_submap_image = np.eye(4)
+    T_submap_image[:3, :3], T_submap_image[:3, 3] = st.R_world_image, st.centre
+    q = SimpleNamespace(T_submap_camera=T_submap_image @ np.linalg.inv(L.G_CAMERA_IMAGE), image_id="a",
+                        keypoints=np.c_[st.points2d, np.ones((len(st.points2d), 2))],
+                        points3d=st.points3d, image_size=st.image_size)
+    exact = L.VoteContext(st.ground, 1.35).prior(q)
+    assert np.allclose(exact.gravity_image, st.gravity_image) and exact.verifier is None
+    noisy = [L.VoteContext(st.ground, 1.35, gravity_noise_deg=2.0).prior(q, seed=s).gravity_image for s in (0, 0, 1)]
+    angle = np.degrees(np.arccos(np.clip(noisy[0] @ st.gravity_image, -1, 1)))
+    assert angle == pytest.approx(2.0, abs=1e-6)
+    assert np.array_equal(noisy[0], noisy[1]) and not np.allclose(noisy[0], noisy[2])
