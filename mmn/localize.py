@@ -60,8 +60,8 @@ from __future__ import annotations
 import json
 import math
 import time
-from pathlib import Path
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
@@ -300,10 +300,11 @@ def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray,
     """Camera pose from putative 2D-3D correspondences by PnP inside RANSAC.
 
     ``points2d`` (N, 2) are undistorted pixels, ``points3d`` (N, 3) world (submap) points, ``K`` the
-    3x3 pinhole matrix of the undistorted image. ``estimator`` is ``"epnp"`` (the paper's) or
+    3x3 pinhole matrix of the undistorted image. ``estimator`` is ``"epnp"`` (the paper's),
     ``"magsac"`` (see the module docstring) or ``"vote"`` (gravity-aware pose voting,
     :mod:`mmn.pose_voting`: needs ``prior``, a :class:`mmn.pose_voting.VotePrior`, and uses
-    ``patch_ids``/``point_ids`` to count one vote per patch and 3D point); options left None take the values of
+    ``patch_ids``/``point_ids`` to count one vote per patch and 3D point; RANSAC's
+    ``iterations``/``confidence``/``sampler`` do not apply to it). Options left None take the values of
     ``ESTIMATORS[estimator]``. ``order`` (indices, best match first, e.g. by descriptor distance)
     is used by ``sampler="prosac"`` (magsac only). ``seed`` makes the run reproducible: it seeds
     USAC's generator, and for EPnP (whose OpenCV RNG is fixed internally, ``cv2.setRNGSeed`` has no
