@@ -1580,10 +1580,11 @@ class VoteContext:
         R_submap_image = np.asarray(query.T_submap_camera)[:3, :3] @ G_CAMERA_IMAGE[:3, :3]
         gravity = gravity_in_image(R_submap_image, self.ground.E[2])
         if self.gravity_noise_deg:
-            from .pose_voting import _axis_rotation
+            from .geometry import rotation_from_axis_angle
 
             axis = np.cross(gravity, rng(seed, "gravity-noise", query.image_id).normal(size=3))
-            gravity = _axis_rotation(axis, math.radians(self.gravity_noise_deg)) @ gravity
+            axis *= math.radians(self.gravity_noise_deg) / np.linalg.norm(axis)
+            gravity = rotation_from_axis_angle(axis) @ gravity
         verifier = None
         kp = query.keypoints[:, :2] if len(query.keypoints) else np.zeros((0, 2))
         M = len(query.points3d)

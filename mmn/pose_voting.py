@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from .errors import ConfigError, DataFormatError, MissingFileError
+from .geometry import make_se3, rotation_from_axis_angle
 
 LIKELIHOOD_FORMAT = "mmn-match-likelihood/1"
 
@@ -382,10 +383,7 @@ class VoteResult:
     def T_image_world(self) -> np.ndarray | None:
         if self.R_world_image is None:
             return None
-        T = np.eye(4)
-        T[:3, :3] = self.R_world_image.T
-        T[:3, 3] = -self.R_world_image.T @ self.centre
-        return T
+        return make_se3(self.R_world_image.T, -self.R_world_image.T @ self.centre)
 
 
 def _project(R, c, X, K):
@@ -610,7 +608,7 @@ def synthetic_street(seed: int = 0, num_correct: int = 40, num_outliers: int = 3
     roll, pitch = g.uniform(-0.05, 0.05, 2)
     # image axes (x right, y down, z forward) of a level camera looking along +x, then tilted, turned
     level = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
-    tilt = yaw_rotation(0) @ _axis_rotation([1, 0, 0], roll) @ _axis_rotation([0, 1, 0], pitch)
+    tilt = rotation_from_axis_angle([roll, 0.0, 0.0]) @ rotation_from_axis_angle([0.0, pitch, 0.0])
     R_a = yaw_rotation(yaw) @ tilt @ level
     K = SYNTHETIC_K.copy()
     h, w = SYNTHETIC_IMAGE_SIZE
@@ -631,12 +629,6 @@ def synthetic_street(seed: int = 0, num_correct: int = 40, num_outliers: int = 3
                            image_size=SYNTHETIC_IMAGE_SIZE, gravity_image=gravity_in_image(R_s, up),
                            ground=GroundModel.from_points(ground_a @ Q.T, up), camera_height_m=camera_height_m,
                            R_world_image=R_s, centre=Q @ centre_a, map_points=facade_a @ Q.T)
-
-
-def _axis_rotation(axis, angle) -> np.ndarray:
-    a = np.asarray(axis, np.float64) / np.linalg.norm(axis)
-    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K
 
 
 # ============================================================ fitting the likelihood (calibration)

@@ -7,6 +7,7 @@ import pytest
 
 from mmn import localize as L
 from mmn import pose_voting as V
+from mmn.geometry import rotation_from_axis_angle
 from mmn.errors import ConfigError, DataFormatError, MissingFileError
 
 
@@ -22,7 +23,8 @@ def test_gravity_in_image_ignores_heading_and_position():
     up /= np.linalg.norm(up)
     E = V.gravity_aligned_basis(up)
     assert np.allclose(E @ E.T, np.eye(3)) and np.allclose(E[2], up) and np.linalg.det(E) > 0
-    R = V._axis_rotation(g.normal(size=3), 0.7)
+    axis = g.normal(size=3)
+    R = rotation_from_axis_angle(0.7 * axis / np.linalg.norm(axis))
     turned = E.T @ V.yaw_rotation(1.3) @ E @ R           # the same camera turned about the up axis
     assert np.allclose(V.gravity_in_image(R, up), V.gravity_in_image(turned, up))
     assert np.allclose(R @ V.gravity_in_image(R, up), up)
