@@ -12,6 +12,7 @@ import sys
 # stage name -> (module, one-line description)
 STAGES = {
     "world": ("mmn.world", "generate a synthetic RobotCar-format world (runs + ground truth)"),
+    "compare": ("mmn.world_comparison", "do two world folders agree within the stated tolerances"),
     "map": ("mmn.lidar_map", "build 60 m Lidar submaps (ground removed) from run folders"),
     "dataset": ("mmn.dataset", "mine 2D-3D correspondences and write the patch dataset"),
     "train": ("mmn.train", "train 2D3D-MatchNet (single process or torchrun)"),

@@ -176,12 +176,32 @@ def read_ins(path: str | os.PathLike) -> InsTable:
                     status=tuple(table[:, 1].tolist()))
 
 
+# Decimals written per ins.csv column, as the RobotCar files print them: 1e-10 degree (~10 um) for
+# latitude/longitude, micrometres for positions, um/s for velocities, microradians for the attitude.
+# Fixed decimals keep the file identical where two CPUs' math libraries differ in the last bits.
+INS_DECIMALS = {"latitude": 10, "longitude": 10, "altitude": 6, "northing": 6, "easting": 6,
+                "down": 6, "velocity_north": 6, "velocity_east": 6, "velocity_down": 6, "roll": 6,
+                "pitch": 6, "yaw": 6}
+
+
+def _fixed(value: float, decimals: int) -> str:
+    text = f"{float(value):.{decimals}f}"
+    return "0." + "0" * decimals if text.lstrip("-") == "0." + "0" * decimals else text  # no "-0.0"
+
+
 def write_ins(path: str | os.PathLike, timestamps, xyzrpy, velocities=None, utm_zone: str = "30U",
               status: str = "INS_SOLUTION_GOOD") -> None:
-    """Write ``gps/ins.csv``. Floats are written with ``repr`` so that a round trip is exact.
+    """Write ``gps/ins.csv`` with the fixed decimals of :data:`INS_DECIMALS`.
 
-    ``xyzrpy`` holds northing, easting, down, roll, pitch, yaw; velocities default to finite
-    differences. Latitude, longitude and altitude are derived from the UTM coordinates.
+    Args:
+        path: the file to write (atomically).
+        timestamps: (N,) unix microseconds, increasing.
+        xyzrpy: (N, 6) northing, easting, down, roll, pitch, yaw (metres, radians).
+        velocities: (N, 3) north, east, down velocities; default finite differences.
+        utm_zone: the ``utm_zone`` column; latitude, longitude and altitude are derived from it.
+        status: the ``ins_status`` column.
+
+    A round trip returns the poses to within half the last printed digit (5e-7 m, 5e-7 rad).
     """
     ts = np.asarray(timestamps, dtype=np.int64).reshape(-1)
     xyzrpy = np.asarray(xyzrpy, dtype=np.float64)
@@ -190,14 +210,27 @@ def write_ins(path: str | os.PathLike, timestamps, xyzrpy, velocities=None, utm_
     if velocities is None:
         t = ts.astype(np.float64) / 1e6
         velocities = np.gradient(xyzrpy[:, :3], t, axis=0) if ts.size > 1 else np.zeros((ts.size, 3))
+    velocities = np.asarray(velocities, dtype=np.float64).reshape(ts.size, 3)
     zone = int("".join(ch for ch in utm_zone if ch.isdigit()) or 30)
     lat, lon = utm_to_latlon(xyzrpy[:, 0], xyzrpy[:, 1], zone)
+    values = {"latitude": lat, "longitude": lon, "altitude": -xyzrpy[:, 2],
+              "northing": xyzrpy[:, 0], "easting": xyzrpy[:, 1], "down": xyzrpy[:, 2],
+              "velocity_north": velocities[:, 0], "velocity_east": velocities[:, 1],
+              "velocity_down": velocities[:, 2], "roll": xyzrpy[:, 3], "pitch": xyzrpy[:, 4],
+              "yaw": xyzrpy[:, 5]}
     out = [",".join(INS_COLUMNS)]
     for i in range(ts.size):
-        n, e, d, r, p, y = (repr(float(v)) for v in xyzrpy[i])
-        vn, ve, vd = (repr(float(v)) for v in velocities[i])
-        out.append(",".join([str(int(ts[i])), status, repr(float(lat[i])), repr(float(lon[i])),
-                             repr(float(-xyzrpy[i, 2])), n, e, d, utm_zone, vn, ve, vd, r, p, y]))
+        row = []
+        for col in INS_COLUMNS:
+            if col == "timestamp":
+                row.append(str(int(ts[i])))
+            elif col == "ins_status":
+                row.append(status)
+            elif col == "utm_zone":
+                row.append(utm_zone)
+            else:
+                row.append(_fixed(values[col][i], INS_DECIMALS[col]))
+        out.append(",".join(row))
     with atomic_path(path) as tmp:
         tmp.write_text("\n".join(out) + "\n")
 

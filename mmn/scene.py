@@ -2083,6 +2083,10 @@ def _roof(mesh, inst, o, eu, en, W, D, s, v_bottom):
 
 
 # ============================================================================================= scene
+# Saved scenes hold positions to the micrometre: finer digits are the CPU's rounding, not geometry.
+SAVED_POSITION_DECIMALS = 6
+
+
 class Scene:
     """One traversal's world as a single triangle mesh with classes, materials and textures.
 
@@ -2257,13 +2261,14 @@ class Scene:
     def save(self, path, origin_ned=(0.0, 0.0, 0.0)) -> None:
         """Write an ``.npz`` (atomic, byte-identical for identical scenes).
 
-        ``vertices`` and ``inst_origin`` are stored in the world frame (local + ``origin_ned``);
+        ``vertices`` and ``inst_origin`` are stored in the world frame (local + ``origin_ned``),
+        rounded to micrometres (:data:`SAVED_POSITION_DECIMALS`: the same file on every CPU);
         ``origin`` records ``origin_ned`` so that :meth:`load` returns the local frame.
         """
         origin = np.asarray(origin_ned, np.float64).reshape(3)
         arrays = {name: getattr(self, name) for name in self.ARRAYS}
-        arrays["vertices"] = self.vertices + origin
-        arrays["inst_origin"] = self.inst_origin + origin
+        arrays["vertices"] = np.round(self.vertices + origin, SAVED_POSITION_DECIMALS)
+        arrays["inst_origin"] = np.round(self.inst_origin + origin, SAVED_POSITION_DECIMALS)
         arrays["origin"] = origin
         arrays["season"] = np.array(self.season)
         arrays["format"] = np.array("mmn-scene/1")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -77,6 +78,31 @@ def _json_default(o: Any) -> Any:
     if isinstance(o, Path):
         return str(o)
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def round_floats(obj: Any, significant: int = 9) -> Any:
+    """``obj`` with every float (also in nested dicts, lists and arrays) rounded to ``significant``
+    significant digits.
+
+    Derived quantities written to JSON (lengths, durations, RMS errors) keep what they mean and drop
+    the last bits, which differ between CPUs' vectorised math; ints, strings and bools pass through.
+
+    Example:
+        >>> round_floats({"length_m": 37.36048590630888, "runs": [1, 2.0000000000000004]})
+        {'length_m': 37.3604859, 'runs': [1, 2.0]}
+    """
+    if isinstance(obj, dict):
+        return {k: round_floats(v, significant) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [round_floats(v, significant) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return round_floats(obj.tolist(), significant)
+    if isinstance(obj, (float, np.floating)) and not isinstance(obj, bool):
+        value = float(obj)
+        return float(f"{value:.{significant}g}") if math.isfinite(value) else value
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
 
 
 def read_json(path: str | os.PathLike) -> Any:

@@ -26,13 +26,29 @@ What one traversal simulates
   shot and read noise in the raw Bayer domain, a tone curve and 8-bit rggb PNGs. Per image a class and
   a depth map are ray cast at the pixel centres of the *undistorted* image.
 
-Output (``python -m mmn world --preset P --seed N --out DIR``; layout in ``notes/TEAM.md``)::
+Output (``python -m mmn world --preset P --seed N --out DIR``)::
 
     DIR/world.json, DIR/models/, DIR/extrinsics/, DIR/<run>/ (RobotCar layout),
     DIR/ground_truth/<run>/ (ins_true.csv, conditions.json, scene.npz, lms_front_labels.npz,
                              <camera>/<ts>_class.png, <camera>/<ts>_depth.png, complete.json)
 
-Generation is deterministic per seed (bitwise identical files whatever the number of workers),
+Precision of what is written (fixed, so that the last bits of a CPU's vectorised math do not reach
+the files; :mod:`mmn.world_comparison` checks two generations against these)::
+
+    gps/ins.csv, ins_true.csv    positions and altitude 1e-6 m, roll/pitch/yaw 1e-6 rad, velocities
+                                 1e-6 m/s, latitude/longitude 1e-10 deg (fixed decimals, as RobotCar)
+    lms_front/<ts>.bin           range quantised to 1 mm (the LMS-151's step), x and y rounded to
+                                 1e-6 m, reflectance to whole counts; float64 as the SDK reads it
+    <camera>/<ts>.png            8-bit raw Bayer levels
+    <ts>_depth.png, _class.png   depth in whole millimetres (uint16), class ids (uint8)
+    scene.npz                    vertex and instance positions 1e-6 m (float64), the rest exact
+    *.json                       derived floats (lengths, durations, RMS errors) 9 significant digits
+    models/, extrinsics/         exact (``repr``): computed by scalar arithmetic, the same everywhere
+
+Generation is deterministic per seed: on one machine, bitwise identical files whatever the number
+of workers; on another CPU (other SIMD paths in numpy and in Embree's ray casting) the
+fixed-precision files above are identical in practice, and the sensor data differ in a few lidar
+returns and pixels, within :class:`mmn.world_comparison.WorldTolerances`. It is
 resumable per traversal (``complete.json`` is written last; a traversal without it is redone, frames
 already complete are kept) and parallel over frames and scans with up to two worker processes.
 Python access: :class:`World`, :class:`GroundTruth`, :func:`generate_world`, :func:`ensure_world`.
@@ -62,7 +78,7 @@ from .robotcar import (CameraModel, G_CAMERA_IMAGE, RobotCarRun, Rig, SDK_EXTRIN
                        write_camera_model, write_extrinsics, write_ins, write_raw_image,
                        write_timestamps)
 from .utils import (atomic_path, data_root, derive_seed, import_open3d, progress, read_json, rng,
-                    temporary_environ, write_json_atomic)
+                    round_floats, temporary_environ, write_json_atomic)
 
 FORMAT = "mmn-world/1"
 CAMERAS = ("mono_left", "mono_right")
@@ -840,6 +856,13 @@ def beam_angles(cfg: LidarConfig) -> np.ndarray:
     return np.linspace(-half, half, cfg.beams)
 
 
+# What the LMS-151 reports: ranges in whole millimetres and integer reflectance counts. x, y are the
+# SDK's r cos(theta), r sin(theta), rounded to micrometres so that the file does not carry the last
+# bits of the CPU's vectorised trigonometry.
+LIDAR_RANGE_STEP_M = 0.001
+SCAN_XY_DECIMALS = 6
+
+
 def simulate_scans(scene, rc, T_local_laser: np.ndarray, cfg: LidarConfig, seeds: list[int],
                    nthreads: int = 0):
     """Simulate scans at laser poses (S, 4, 4) -> list of ``(xyr (n, 3) float64, labels (n,) uint8)``.
@@ -868,11 +891,13 @@ def simulate_scans(scene, rc, T_local_laser: np.ndarray, cfg: LidarConfig, seeds
         p_drop = np.asarray(scene.lidar_dropout(tri), dtype=np.float64) + cfg.random_dropout
         p_drop = p_drop + np.clip(1.0 - cos_inc / cfg.grazing_cos, 0.0, 1.0)
         p_drop = p_drop + 0.5 * (tk[idx] / cfg.max_range_m) ** 2 * (1.0 - refl)
-        r = tk[idx] + cfg.range_noise_m * noise[idx]
+        r = np.round((tk[idx] + cfg.range_noise_m * noise[idx]) / LIDAR_RANGE_STEP_M) * LIDAR_RANGE_STEP_M
         keep = (u_drop[idx] >= p_drop) & (r >= cfg.min_range_m) & (r <= cfg.max_range_m)
         r, th, refl, tri = r[keep], theta[idx[keep]], refl[keep], tri[keep]
         value = cfg.reflectance_scale * refl * (1.0 + cfg.reflectance_noise * u_refl[idx[keep]])
-        xyr = np.stack([r * np.cos(th), r * np.sin(th), np.clip(value, 0.0, None)], axis=1)
+        xyr = np.stack([np.round(r * np.cos(th), SCAN_XY_DECIMALS),
+                        np.round(r * np.sin(th), SCAN_XY_DECIMALS),
+                        np.round(np.clip(value, 0.0, None))], axis=1)
         out.append((xyr, np.asarray(scene.tri_class, dtype=np.uint8)[tri]))
     return out
 
@@ -1406,12 +1431,13 @@ def _write_run_end(out: Path, plan: RunPlan, info: dict, lidar_results: list) ->
     write_timestamps(run_dir / f"{LIDAR}.timestamps", plan.lidar_timestamps)
     for cam in CAMERAS:
         write_timestamps(run_dir / f"{cam}.timestamps", plan.camera_timestamps[cam])
-    write_json_atomic(gt_dir / "conditions.json", info)
+    write_json_atomic(gt_dir / "conditions.json", round_floats(info))
     summary = {"run": plan.name, "scans": int(plan.lidar_timestamps.size),
                "lidar_points": int(labels.size),
                "frames": {c: int(plan.camera_timestamps[c].size) for c in CAMERAS},
                "ins_samples": int(plan.ins_timestamps.size), "length_m": plan.trajectory.length_m,
                "duration_s": plan.trajectory.duration_s}
+    summary = round_floats(summary)
     write_json_atomic(gt_dir / _COMPLETE, summary)          # last: the traversal's marker
     return summary
 

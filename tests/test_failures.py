@@ -341,13 +341,9 @@ def test_cli_help(capsys):
 
 
 # ============================================================================== the tiny world
-TINY = Path.home() / ".cache" / "mmn" / "worlds" / "tiny-seed0" / "dataset"
-
-
 @pytest.fixture(scope="module")
-def tiny_analysis():
-    if not (TINY / "dataset.json").exists():
-        pytest.skip("tiny world dataset not generated")
+def tiny_analysis(tiny_world_dataset):
+    TINY = tiny_world_dataset
     from mmn.dataset import load_test_queries
     from mmn.retrieval import SubmapDescriptors, evaluation_submaps
 

@@ -4,6 +4,7 @@ descriptors, the descriptor cache and the D comparison on the mining fixture wor
 from __future__ import annotations
 
 import json
+import shutil
 import warnings
 
 import numpy as np
@@ -20,9 +21,14 @@ from test_mining import fixture_world
 
 # ============================================================================ shared fixtures
 def demo_dataset(tmp_path_factory) -> D.DatasetInfo:
-    """The mining fixture world's dataset (built once per session, its own folder)."""
+    """The mining fixture world's dataset (once per session, its own folder: the tests here add
+    descriptor caches). A copy of tests/test_dataset.py's build when that ran first: the same world
+    and options give the same files."""
     world = fixture_world(tmp_path_factory)
     out = tmp_path_factory.getbasetemp() / "demo_dataset"
+    built = tmp_path_factory.getbasetemp() / "mining_dataset"
+    if not (out / "dataset.json").exists() and (built / "dataset.json").exists():
+        shutil.copytree(built, out, ignore=shutil.ignore_patterns("cache"))
     if not (out / "dataset.json").exists():
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", MMNWarning)

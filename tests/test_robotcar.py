@@ -21,12 +21,19 @@ def ins_file(tmp_path):
     return path, ts, x
 
 
-def test_ins_round_trip_exact(ins_file):
+def test_ins_round_trip_to_the_printed_decimals(ins_file):
     path, ts, x = ins_file
     t = rc.read_ins(path)
     np.testing.assert_array_equal(t.timestamps, ts)
-    assert np.abs(t.xyzrpy - x).max() <= 1e-9
-    np.testing.assert_allclose(t.poses, g.se3_from_xyzrpy(x), atol=1e-9)
+    assert np.abs(t.xyzrpy - np.round(x, 6)).max() <= 1e-9      # 6 decimals, as RobotCar prints
+    assert 1e-7 < np.abs(t.xyzrpy - x).max() <= 5e-7 + 1e-9
+    np.testing.assert_allclose(t.poses, g.se3_from_xyzrpy(x), atol=1e-6)
+    row = path.read_text().splitlines()[1].split(",")
+    assert [len(v.split(".")[1]) for v in row[2:8]] == [10, 10, 6, 6, 6, 6]
+    assert [len(v.split(".")[1]) for v in row[9:]] == [6] * 6
+    # the last bits of a CPU's math do not reach the file
+    rc.write_ins(path.parent / "again.csv", ts, x + 1e-12 * np.random.default_rng(2).standard_normal(x.shape))
+    assert (path.parent / "again.csv").read_bytes() == path.read_bytes()
     assert t.columns["latitude"][0] == pytest.approx(51.75, abs=0.2)  # Oxford
     assert len(t.status) == 50 and t.status[0] == "INS_SOLUTION_GOOD"
 

@@ -326,7 +326,10 @@ def test_save_load_round_trip(summer, tmp_path):
     summer.save(path)
     back = Scene.load(path)
     for name in Scene.ARRAYS:
-        assert getattr(back, name).tobytes() == getattr(summer, name).tobytes(), name
+        if name in ("vertices", "inst_origin"):     # saved to the micrometre
+            np.testing.assert_array_equal(getattr(back, name), np.round(getattr(summer, name), 6))
+        else:
+            assert getattr(back, name).tobytes() == getattr(summer, name).tobytes(), name
     assert back.season == summer.season
     # byte-identical files for identical scenes
     summer.save(tmp_path / "again.npz")
@@ -338,7 +341,7 @@ def test_save_load_round_trip(summer, tmp_path):
         np.testing.assert_allclose(z["vertices"] - summer.vertices, np.broadcast_to(origin, summer.vertices.shape), atol=1e-6)
         np.testing.assert_array_equal(z["origin"], origin)
     w = Scene.load(tmp_path / "world.npz")
-    np.testing.assert_allclose(w.vertices, summer.vertices, atol=1e-8)
+    np.testing.assert_allclose(w.vertices, summer.vertices, atol=5e-7 + 1e-8)
     np.testing.assert_array_equal(w.origin_ned, origin)
 
 

@@ -363,16 +363,6 @@ def test_two_process_data_parallel_replicas_stay_identical(tmp_path):
 
 
 # ------------------------------------------------------------------------ the tiny world's dataset
-@pytest.fixture(scope="session")
-def tiny_world_dataset():
-    """The tiny world's 2D-3D patch dataset (generated once and cached in mmn.utils.data_root())."""
-    from mmn import dataset as D, world as W
-
-    with __import__("warnings").catch_warnings():
-        __import__("warnings").simplefilter("ignore", T.MMNWarning)
-        return D.ensure_dataset(W.ensure_world("tiny", seed=0)).root
-
-
 def test_tiny_preset_learns_on_the_tiny_worlds_pairs(tiny_world_dataset, tmp_path):
     """A learning signal on real mined pairs (not a timing): after 200 steps of the tiny preset, the
     training pairs' recall@5 among all volumes of their submap is at least 3x chance.

@@ -17,8 +17,10 @@ import pytest
 from mmn.errors import MMNWarning
 
 from mmn import classes, world as W
-from mmn.errors import ConfigError, MissingFileError
+from mmn.cli import main as mmn_cli
+from mmn.errors import ConfigError, DataFormatError, MissingFileError
 from mmn.geometry import invert_se3, transform_points
+from mmn.world_comparison import compare_worlds
 from mmn.robotcar import (RobotCarRun, demosaic, read_ins, read_lms_scan, read_raw_image,
                           read_timestamps)
 
@@ -100,7 +102,7 @@ def test_timestamps_increasing_and_inside_ins(short_world):
 
 
 def test_round_trips_exact(short_world):
-    """What the readers return is exactly what the simulator produced (poses 1e-9, data bitwise)."""
+    """What the readers return is exactly what the simulator produced (poses to the files' 6 decimals, data bitwise)."""
     w = short_world
     cfg = w.world_config
     city = W._build_city(cfg, w.seed)
@@ -117,11 +119,11 @@ def test_round_trips_exact(short_world):
     true = xyzrpy_from_se3(T_ins)
     true[:, :3] += W.ORIGIN_NED
     np.testing.assert_array_equal(gt.ins_true.timestamps, plan.ins_timestamps)
-    assert np.abs(gt.ins_true.xyzrpy - true).max() < 1e-9
+    assert np.abs(gt.ins_true.xyzrpy - true).max() <= 5e-7 + 1e-9     # ins.csv's 6 decimals
     err = W.ins_error(cfg.ins_error, plan.seconds(plan.ins_timestamps), w.seed, i)
     meas = true + err
     meas[:, 5] = W.wrap_angle(meas[:, 5])
-    assert np.abs(run.ins.xyzrpy - meas).max() < 1e-9
+    assert np.abs(run.ins.xyzrpy - meas).max() <= 5e-7 + 1e-9
     # scans, bitwise
     scene, rc = gt.scene_mesh(), gt.raycasting_scene()    # the sensors render the saved scene
     full = city.scene(i, plan.conditions.season_value, plan.conditions.traversal_seed)
@@ -129,7 +131,7 @@ def test_round_trips_exact(short_world):
     cropped = W.crop_scene(full, xy, cfg.scene_crop_m)
     np.testing.assert_array_equal(scene.triangles, cropped.triangles)
     np.testing.assert_array_equal(scene.tri_class, cropped.tri_class)
-    assert np.abs(scene.vertices - cropped.vertices).max() < 1e-8
+    assert np.abs(scene.vertices - cropped.vertices).max() <= 5e-7 + 1e-8   # saved to the micrometre
     T_vl, T_vc = W._rig_local()
     ks = [0, 57, plan.lidar_timestamps.size - 1]
     T = plan.trajectory.poses(plan.seconds(plan.lidar_timestamps[ks])) @ T_vl
@@ -456,7 +458,6 @@ def test_ensure_world_reuses(tmp_path, monkeypatch):
 FIXTURE = Path(__file__).resolve().parent.parent / "data" / "fixture"
 
 
-@pytest.mark.skipif(not (FIXTURE / "world.json").exists(), reason="fixture not generated")
 def test_fixture_is_a_readable_world():
     w = W.World(FIXTURE)
     run = w.run(w.runs[0])
@@ -467,12 +468,128 @@ def test_fixture_is_a_readable_world():
     assert size < 6e6
 
 
-@pytest.mark.skipif(not (FIXTURE / "world.json").exists(), reason="fixture not generated")
-def test_fixture_matches_its_command(tmp_path):
-    """The committed fixture is exactly what its recorded command makes (see data/fixture/README.md)."""
+PORTABLE = ("ins.csv", "ins_true.csv", "scene.npz", ".json", ".timestamps", "models/",
+            "extrinsics/")   # written at fixed precision: the same bytes whatever the CPU
+
+
+def _regenerate_fixture(out: Path) -> "W.World":
     meta = W.World(FIXTURE).meta
-    again = W.generate_world(tmp_path / "fixture", preset=meta["preset"], seed=meta["seed"],
-                             workers=1, show_progress=False)
-    committed = {k: v for k, v in _hashes(FIXTURE).items() if k != "README.md"}
-    assert _hashes(again.path) == committed, \
-        "data/fixture is stale: re-run the command in data/fixture/README.md"
+    return W.generate_world(out, preset=meta["preset"], seed=meta["seed"], workers=1,
+                            show_progress=False)
+
+
+@pytest.fixture(scope="session")
+def regenerated_fixture(tmp_path_factory):
+    """data/fixture made again by its recorded command (data/fixture/README.md), on this machine."""
+    return _regenerate_fixture(tmp_path_factory.mktemp("fixture") / "again")
+
+
+def test_fixture_matches_its_command(regenerated_fixture):
+    """The committed fixture is what its recorded command makes, within the stated tolerances of
+    mmn.world_comparison (the fixture may have been made on another CPU)."""
+    report = compare_worlds(FIXTURE, regenerated_fixture.path)
+    assert report.ok, "data/fixture is stale: re-run the command in data/fixture/README.md\n" + \
+        report.table()
+    assert {c.what for c in report.checks} >= {
+        "ins position (m)", "scan returns off (all files)", "image pixels off (all files)",
+        "class pixels off (all files)", "depth pixels off (all files)", "lidar labels off (all files)",
+        "scene positions (m)", "json numbers (share of limit)", "distortion LUT (px)"}
+
+
+def test_last_bit_differences_change_no_portable_file(regenerated_fixture, tmp_path, monkeypatch):
+    """Another CPU's math, simulated: the true poses and the scene's vertices perturbed at the
+    1e-12 level. The fixed-precision files keep their bytes and the world still matches."""
+    g = np.random.default_rng(12)
+    poses = W.Trajectory.poses
+
+    def perturbed_poses(self, t):
+        T = poses(self, t).copy()
+        T[:, :3, 3] *= 1.0 + 1e-12 * g.standard_normal((len(T), 3))
+        T[:, :3, :3] += 1e-12 * g.standard_normal((len(T), 3, 3))
+        return T
+
+    crop = W.crop_scene
+
+    def perturbed_crop(*args, **kwargs):
+        scene = crop(*args, **kwargs)
+        scene.vertices *= 1.0 + 1e-12 * g.standard_normal(scene.vertices.shape)
+        return scene
+
+    monkeypatch.setattr(W.Trajectory, "poses", perturbed_poses)
+    monkeypatch.setattr(W, "crop_scene", perturbed_crop)
+    again = _regenerate_fixture(tmp_path / "perturbed")
+    report = compare_worlds(FIXTURE, again.path)
+    assert report.ok, report.table()
+    mine, theirs = _hashes(regenerated_fixture.path), _hashes(again.path)
+    portable = [k for k in mine if any(p in k for p in PORTABLE)]
+    assert len(portable) >= 8 and all(mine[k] == theirs[k] for k in portable), \
+        [k for k in portable if mine[k] != theirs[k]]
+
+
+def _edit_scan(path: Path) -> None:
+    xyr = read_lms_scan(path)
+    xyr[:, :2] *= 1.001                          # a 0.1 % range scale: 9 mm at 9 m
+    xyr.tofile(path)
+
+
+def _edit_image(path: Path) -> None:
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(path), np.clip(img.astype(np.int64) + 3, 0, 255).astype(img.dtype))
+
+
+def _edit_depth(path: Path) -> None:
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    img[-20:, :20] = np.where(img[-20:, :20] > 0, img[-20:, :20] + 10, 0)   # 1 cm, a lower corner
+    cv2.imwrite(str(path), img)
+
+
+def _edit_ins(path: Path) -> None:
+    lines = path.read_text().splitlines()
+    cols = lines[5].split(",")
+    cols[5] = f"{float(cols[5]) + 0.001:.6f}"          # northing of one row, 1 mm
+    lines[5] = ",".join(cols)
+    path.write_text("\n".join(lines) + "\n")
+
+
+@pytest.mark.parametrize("what, edit, failing", [
+    ("ins.csv", _edit_ins, "ins position (m)"),
+    ("scan", _edit_scan, "scan returns off (per file)"),
+    ("image", _edit_image, "image pixels off (per file)"),
+    ("depth", _edit_depth, "depth pixels off (per file)"),
+])
+def test_fixture_comparison_catches_real_errors(tmp_path, what, edit, failing):
+    copy = tmp_path / "fixture"
+    shutil.copytree(FIXTURE, copy)
+    w = W.World(copy)
+    run = w.run(w.runs[0])
+    path = {"ins.csv": run.path / "gps" / "ins.csv",
+            "scan": run.scan_path(run.timestamps("lms_front")[40]),
+            "image": run.image_path("mono_left", run.timestamps("mono_left")[3]),
+            "depth": w.truth(w.runs[0]).path / "mono_right" /
+            f"{run.timestamps('mono_right')[2]}_depth.png"}[what]
+    edit(path)
+    report = compare_worlds(FIXTURE, copy)
+    assert not report.ok
+    assert failing in {c.what for c in report.failures}
+    assert {c.worst for c in report.failures} <= {str(path.relative_to(copy)), ""}   # "" pooled
+
+
+def test_fixture_comparison_reports_missing_files_and_bad_input(tmp_path, capsys):
+    copy = tmp_path / "fixture"
+    shutil.copytree(FIXTURE, copy)
+    run = W.World(copy).run(W.World(copy).runs[0])
+    gone = run.scan_path(run.timestamps("lms_front")[0])
+    gone.unlink()
+    report = compare_worlds(FIXTURE, copy)
+    assert not report.ok and report.missing == [str(gone.relative_to(copy))] and not report.extra
+    assert mmn_cli(["compare", str(FIXTURE), str(copy)]) == 1
+    assert "DIFFERENT" in capsys.readouterr().out
+    gone.write_bytes(b"\0" * 25)                           # a truncated scan: named in the error
+    with pytest.raises(DataFormatError, match=gone.name):
+        compare_worlds(FIXTURE, copy)
+    with pytest.raises(MissingFileError):
+        compare_worlds(FIXTURE, tmp_path / "nowhere")

@@ -1,0 +1,26 @@
+"""Shared session fixtures: the tiny world and its dataset, built once and used by every test that
+needs them, so that no test depends on what an earlier run left in the cache."""
+
+from __future__ import annotations
+
+import warnings
+
+import pytest
+
+from mmn import dataset as D, world as W
+from mmn.errors import MMNWarning
+
+
+@pytest.fixture(scope="session")
+def tiny_world():
+    """The ``tiny`` world, seed 0, in ``mmn.utils.data_root()`` (generated if missing; the
+    notebooks run by nbval in the same session read the same folder)."""
+    return W.ensure_world("tiny", seed=0)
+
+
+@pytest.fixture(scope="session")
+def tiny_world_dataset(tiny_world):
+    """The tiny world's 2D-3D patch dataset folder (mined if missing)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", MMNWarning)
+        return D.ensure_dataset(tiny_world).root
