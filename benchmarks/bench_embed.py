@@ -41,7 +41,7 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
 
-    from mmn.train import default_checkpoint, load_checkpoint
+    from mmn.checkpoint import default_checkpoint, load_checkpoint
 
     model, _ = load_checkpoint(a.checkpoint or default_checkpoint())
     model.eval()

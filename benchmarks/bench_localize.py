@@ -147,15 +147,15 @@ def real_frames(path, preset: str, seed: int, checkpoint, frames: int) -> None:
     (descriptors from the checkpoint), plus retrieval, SIFT-map building and query SIFT."""
     import torch
 
-    from mmn.demo import resolve_checkpoint
+    from mmn.checkpoint import load_checkpoint, resolve_checkpoint
+    from mmn.inputs import resolve_dataset
     from mmn.retrieval import embed_test_data, top_k
-    from mmn.train import load_checkpoint
     from mmn.world import World
 
     torch.set_num_threads(2)
     from mmn.pose_voting import checkpoint_likelihood
 
-    info = L.resolve_dataset(path, preset, seed)
+    info = resolve_dataset(path, preset, seed)
     ckpt = resolve_checkpoint(checkpoint)
     model, _ = load_checkpoint(ckpt)
     print(f"\n## 5. Real test frames ({info.world_path.name}, held-out traversal, {frames} frames)\n")

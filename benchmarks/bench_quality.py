@@ -4,7 +4,7 @@
     python benchmarks/bench_quality.py --frame-stride 4 --out quality.md
     python benchmarks/bench_quality.py --checkpoint runs/matchnet/best.pt --preset tiny
 
-Runs :func:`mmn.localize.evaluate` on the world's held-out traversal with both estimators (the
+Runs :func:`mmn.evaluation.evaluate` on the world's held-out traversal with both estimators (the
 paper's EPnP-RANSAC and MAGSAC++) and every protocol on the same frames, then prints: the
 setting, recall@K (with chance), a Table I-style table per estimator, and the issue's floors
 (honest >= 30 % and > random, oracle >= 90 %) as measured, pass or not. Embedding every patch of
@@ -20,8 +20,9 @@ import time
 import torch
 
 from mmn import localize as L
-from mmn.demo import resolve_checkpoint
-from mmn.train import load_checkpoint
+from mmn.checkpoint import load_checkpoint, resolve_checkpoint
+from mmn.evaluation import evaluate
+from mmn.inputs import resolve_dataset
 from mmn.utils import write_text_atomic
 
 
@@ -39,12 +40,12 @@ def main() -> None:
     ap.add_argument("--out", default=None, help="also write the Markdown here")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    info = L.resolve_dataset(args.path, args.preset, args.seed)
+    info = resolve_dataset(args.path, args.preset, args.seed)
     ckpt = resolve_checkpoint(args.checkpoint)
     model, _ = load_checkpoint(ckpt)
     t0 = time.perf_counter()
     estimators = tuple(e for e in args.estimators.split(",") if e)
-    ev = L.evaluate(info.root, model, traversal=args.traversal, estimators=estimators,
+    ev = evaluate(info.root, model, traversal=args.traversal, estimators=estimators,
                     settings=args.settings, frame_stride=args.frame_stride,
                     cache_dir=info.root / "cache" / "descriptors")
     i = ev.info

@@ -1,27 +1,39 @@
 """mmn: a tutorial and reproduction kit for 2D3D-MatchNet (Feng, Hu, Ang, Lee, ICRA 2019).
 
-One flat module per pipeline stage (each runnable as ``python -m mmn <stage>``):
+One module per topic, in layers. A module imports only from the layers below its own and, within
+its layer, only from the modules listed before it (``tests/test_layering.py`` keeps this true;
+``python -m mmn.layering`` prints every module with its lines and imports):
 
-=================  ==========================================================  ==========
-module             stage                                                       notebook
-=================  ==========================================================  ==========
-``robotcar``       Oxford RobotCar readers and writers (INS, scans, images)    01
-``scene``          the procedural city: geometry, semantic classes, textures   01
-``world``          the simulated RobotCar rig driving the city                 01
-``lidar_map``      push-broom scans + INS -> 60 m submaps, ground removed     01
-``keypoints``      ISS (3D) and SIFT (2D) keypoints                            02
-``mining``         2D-3D correspondence mining                                 03
-``dataset``        the 2D-3D patch dataset (shards, torch Datasets)            03
-``network``        VGG + PointNet triplet network and its loss                 04
-``train``          training (single process or torchrun DDP)                   04
-``retrieval``      descriptors and top-K recall                                05
-``localize``       PnP + RANSAC localisation, protocols, baselines             06
-``analysis``       failure-case analysis                                       07
-``demo``           the whole pipeline on one world                             all
-=================  ==========================================================  ==========
+============  ======================================================================================
+layer         modules
+============  ======================================================================================
+foundations   errors, utils, geometry, classes, pointcloud
+data          robotcar, scene, world, world_comparison, lidar_map
+mining        keypoints, mining, dataset
+model         network, checkpoint, inputs
+cores         retrieval, pose_voting, localize
+drivers       train, evaluation, calibration, failures, exercises
+top           demo, cli
+============  ======================================================================================
 
-Shared pieces: ``errors`` (the kit's exception types), ``geometry`` (SE3, rotations),
-``confs`` (named configurations), ``utils`` (atomic writes, progress bars, seeding), ``viz``.
+What each holds, and its notebook:
+
+* ``errors`` the kit's exception types; ``utils`` atomic writes, progress bars, seeds, the data
+  root; ``geometry`` SE3, rotations, projection; ``classes`` the semantic classes;
+  ``pointcloud`` point-cloud files.
+* ``robotcar`` the Oxford RobotCar readers and writers (01); ``scene`` the procedural city (01);
+  ``world`` the simulated RobotCar rig driving it (01); ``world_comparison`` do two worlds agree
+  within tolerances; ``lidar_map`` push-broom scans + INS -> 60 m submaps, ground removed (01).
+* ``keypoints`` ISS and SIFT (02); ``mining`` 2D-3D correspondence mining (03); ``dataset`` the
+  patch dataset (03).
+* ``network`` the VGG + PointNet triplet network and its loss (04); ``checkpoint`` the checkpoint
+  format, the shipped default; ``inputs`` a world, dataset or checkpoint from a path or a preset.
+* ``retrieval`` descriptors and top-K recall (05); ``pose_voting`` gravity-aware pose voting (06);
+  ``localize`` PnP + RANSAC, the protocols, pose errors, the SIFT-map baseline (06).
+* ``train`` training (04); ``evaluation`` the evaluation loop, results and the D study (05, 06);
+  ``calibration`` the vote estimator's match likelihood (06); ``failures`` failure analysis (07);
+  ``exercises`` the notebooks' exercises.
+* ``demo`` the whole pipeline on one world; ``cli`` ``python -m mmn <stage>``.
 """
 
 __version__ = "0.1.0"

@@ -9,6 +9,9 @@ from __future__ import annotations
 import importlib
 import sys
 
+from . import __version__
+from .utils import run_stage
+
 # stage name -> (module, one-line description)
 STAGES = {
     "world": ("mmn.world", "generate a synthetic RobotCar-format world (runs + ground truth)"),
@@ -16,8 +19,8 @@ STAGES = {
     "map": ("mmn.lidar_map", "build 60 m Lidar submaps (ground removed) from run folders"),
     "dataset": ("mmn.dataset", "mine 2D-3D correspondences and write the patch dataset"),
     "train": ("mmn.train", "train 2D3D-MatchNet (single process or torchrun)"),
-    "evaluate": ("mmn.localize", "top-K recall and camera localisation on the held-out data"),
-    "calibrate": ("mmn.pose_voting", "fit a checkpoint's match likelihood for the vote estimator"),
+    "evaluate": ("mmn.evaluation", "top-K recall and camera localisation on the held-out data"),
+    "calibrate": ("mmn.calibration", "fit a checkpoint's match likelihood for the vote estimator"),
     "demo": ("mmn.demo", "the whole pipeline on one world, end to end"),
     "failures": ("mmn.failures", "failure analysis of the localisation (per class, per cause, Fig. 9)"),
     "exercises": ("mmn.exercises", "strip notebook solutions for students, or check a notebook"),
@@ -38,20 +41,11 @@ def main(argv: list[str] | None = None) -> int:
         print(_usage())
         return 0
     if argv[0] in ("-V", "--version"):
-        from . import __version__
-
         print(__version__)
         return 0
     stage, rest = argv[0], argv[1:]
     if stage not in STAGES:
         print(f"mmn: unknown stage {stage!r}\n\n{_usage()}", file=sys.stderr)
         return 2
-    module = importlib.import_module(STAGES[stage][0])
-    from .errors import MMNError
-
-    try:
-        rc = module.main(rest, prog=f"python -m mmn {stage}")
-    except MMNError as e:
-        print(f"mmn {stage}: error: {e}", file=sys.stderr)
-        return 1
-    return int(rc or 0)
+    module = importlib.import_module(STAGES[stage][0])     # only the stage asked for is imported
+    return run_stage(module.main, stage, rest)

@@ -72,8 +72,12 @@ import numpy as np
 
 from . import classes, mining
 from .errors import ConfigError, DataFormatError, MissingFileError, MMNWarning
-from .utils import (atomic_path, derive_seed, progress, read_json, rng, temporary_environ, write_json_atomic,
-                    write_text_atomic)
+from .lidar_map import build_map, load_map
+from .robotcar import RobotCarRun
+from .utils import (atomic_path, derive_seed, progress, read_json, rng, run_stage, temporary_environ,
+                    write_json_atomic, write_text_atomic)
+from .world import World
+
 
 FORMAT = "mmn-dataset/1"
 _BUILDING = "building.json"
@@ -199,8 +203,6 @@ _WORKER: dict = {}
 
 
 def _mine_task(task: dict) -> dict:
-    from .lidar_map import load_map
-    from .world import World
 
     key = (task["world"], task["run"])
     if key not in _WORKER:
@@ -263,8 +265,6 @@ def build_dataset(world_dir: str | os.PathLike, out: str | os.PathLike | None = 
     (``dataset.json`` ``partial``); its train and val splits refuse to open, and building again
     without the flag mines the rest (the mined submaps are kept).
     """
-    from .lidar_map import build_map, load_map
-    from .world import World
 
     t_start = time.perf_counter()
     world = World(world_dir)
@@ -957,7 +957,6 @@ class TestQuery:
     _cache: Path | None = None
 
     def image(self) -> np.ndarray:
-        from .robotcar import RobotCarRun
 
         return RobotCarRun(self._world_path / self.run).image(self.camera, self.timestamp)
 
@@ -981,7 +980,6 @@ def load_test_queries(root, num_points: int = 1024, seed: int = 0, cache_patches
     info = DatasetInfo(root)
     cameras = info.cameras
     world = info.world_path
-    from .robotcar import RobotCarRun
 
     for e in info.units("test"):
         if submaps is not None and (e["run"], e["submap"]) not in submaps:
@@ -1228,4 +1226,4 @@ def main(argv=None, prog=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_stage(main, "dataset"))

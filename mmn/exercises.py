@@ -44,8 +44,17 @@ from typing import Any, Callable, Iterable
 
 import numpy as np
 
+from .classes import ID, NAMES, UNKNOWN
 from .errors import ConfigError, DataFormatError, MissingFileError, MMNError
-from .utils import temporary_environ
+from .geometry import make_se3, rotation_from_axis_angle, rotation_from_rpy, se3_from_xyzrpy
+from .lidar_map import cut_submaps
+from .localize import rotation_error_deg, translation_error
+from .mining import count_views, greedy_suppression, nearest_within
+from .network import triplet_loss
+from .retrieval import pairwise_sq_distances, recall_at_k
+from .robotcar import CameraModel, InsTable
+from .utils import atomic_path, run_stage, temporary_environ, write_json_atomic
+
 
 BEGIN_SOLUTION = "### BEGIN SOLUTION"
 END_SOLUTION = "### END SOLUTION"
@@ -173,7 +182,6 @@ def _name(fn: Callable, default: str) -> str:
 # ======================================================================= 01: the Lidar map
 def check_se3_from_xyzrpy(fn: Callable) -> None:
     """``fn(xyzrpy)`` -> the 4x4 pose of one ``x y z roll pitch yaw`` row (RobotCar convention)."""
-    from .geometry import rotation_from_rpy, se3_from_xyzrpy
 
     name = _name(fn, "se3_from_xyzrpy")
     ref = "mmn.geometry.se3_from_xyzrpy"
@@ -214,7 +222,6 @@ def check_se3_from_xyzrpy(fn: Callable) -> None:
 
 
 def _reference_camera(fx=200.0, fy=210.0, cx=160.0, cy=120.0):
-    from .robotcar import CameraModel
 
     return CameraModel("exercise", fx, fy, cx, cy)
 
@@ -276,8 +283,6 @@ def check_submap_ids(fn: Callable) -> None:
     """``fn(xyz (N, 3), length_m, min_last_m)`` -> (N,) submap id of every INS row: cut every
     ``length_m`` of travel, the last shorter stretch kept only if at least ``min_last_m`` long
     (-1 for rows of a dropped tail), as :func:`mmn.lidar_map.cut_submaps`."""
-    from .lidar_map import cut_submaps
-    from .robotcar import InsTable
 
     name = _name(fn, "submap_ids")
     ref = "mmn.lidar_map.cut_submaps"
@@ -445,7 +450,6 @@ def check_match_tracks(fn: Callable) -> None:
     ``(match (F, M) int, keep (M,) bool)``: the index of the nearest SIFT keypoint within
     ``radius_px`` (-1: none), and which 3D keypoints matched in at least ``min_views`` images
     (as :func:`mmn.mining.nearest_within` and :func:`mmn.mining.count_views`)."""
-    from .mining import count_views, nearest_within
 
     name = _name(fn, "match_tracks")
     ref = "mmn.mining.nearest_within + count_views"
@@ -498,7 +502,6 @@ def check_greedy_suppression(fn: Callable) -> None:
     """``fn(positions (N, D), priority (N,), radius)`` -> (N,) bool: visiting points by decreasing
     priority (ties: lower index first), keep one unless it lies within ``radius`` of a kept one
     (the 4 m / 32 px rule; :func:`mmn.mining.greedy_suppression`)."""
-    from .mining import greedy_suppression
 
     name = _name(fn, "greedy_suppression")
     ref = "mmn.mining.greedy_suppression"
@@ -537,8 +540,6 @@ def check_soft_margin_triplet_loss(fn: Callable) -> None:
     ``mean ln(1 + exp(alpha (d_pos - d_neg)))`` with Euclidean distances (paper Eq. 1); it must be
     differentiable (same gradients as :func:`mmn.network.triplet_loss`)."""
     import torch
-
-    from .network import triplet_loss
 
     name = _name(fn, "soft_margin_triplet_loss")
     ref = "mmn.network.triplet_loss"
@@ -602,7 +603,6 @@ def check_soft_margin_triplet_loss(fn: Callable) -> None:
 def check_recall_at_k(fn: Callable) -> None:
     """``fn(query (N, D), database (M, D), true_index (N,), ks)`` -> ``{k: share of queries whose
     true database row is among their k nearest}`` (:func:`mmn.retrieval.recall_at_k`)."""
-    from .retrieval import recall_at_k
 
     name = _name(fn, "recall_at_k")
     ref = "mmn.retrieval.recall_at_k"
@@ -623,7 +623,6 @@ def check_recall_at_k(fn: Callable) -> None:
         exp_v = np.array([expected[k] for k in ks])
 
         def hint(gv, q=q, d=d, t=t, ks=ks):
-            from .retrieval import pairwise_sq_distances
 
             far = np.argsort(-pairwise_sq_distances(q, d), axis=1)
             wrong = np.array([np.mean([t[i] in far[i, :k] for i in range(len(t))]) for k in ks])
@@ -641,8 +640,6 @@ def check_pose_errors(fn: Callable) -> None:
     """``fn(T_est (4, 4), T_true (4, 4))`` -> ``(translation error m, rotation error degrees)``: the
     distance between the positions and the geodesic angle of ``R_est^T R_true``
     (:func:`mmn.localize.translation_error`, :func:`mmn.localize.rotation_error_deg`)."""
-    from .geometry import make_se3, rotation_from_axis_angle, se3_from_xyzrpy
-    from .localize import rotation_error_deg, translation_error
 
     name = _name(fn, "pose_errors")
     ref = "mmn.localize.translation_error / rotation_error_deg"
@@ -681,7 +678,6 @@ def check_pose_errors(fn: Callable) -> None:
 def precision_by_class(class_ids: np.ndarray, correct: np.ndarray) -> dict[str, float]:
     """Share of correct items per semantic class present (names from :data:`mmn.classes.NAMES`,
     ``"unknown"`` for 255): the reference of :func:`check_precision_by_class`."""
-    from .classes import NAMES, UNKNOWN
 
     ids = np.asarray(class_ids, np.int64)
     ok = np.asarray(correct, bool)
@@ -694,7 +690,6 @@ def precision_by_class(class_ids: np.ndarray, correct: np.ndarray) -> dict[str, 
 def check_precision_by_class(fn: Callable) -> None:
     """``fn(class_ids (N,), correct (N,) bool)`` -> ``{class name: share correct}`` for every class
     present (``mmn.classes.NAMES``; 255 is ``"unknown"``)."""
-    from .classes import ID, UNKNOWN
 
     name = _name(fn, "precision_by_class")
     ref = "mmn.exercises.precision_by_class (the definition)"
@@ -715,7 +710,6 @@ def check_precision_by_class(fn: Callable) -> None:
         keys = sorted(expected)
 
         def hint(gv, ids=ids, ok=ok, keys=keys):
-            from .classes import NAMES
 
             share = {("unknown" if c == UNKNOWN else NAMES[c]): float(np.mean((ids == c) & ok)) for c in np.unique(ids)}
             if np.allclose(gv, [share[k] for k in keys]):
@@ -859,8 +853,6 @@ def strip(notebooks: Iterable[str | os.PathLike], out_dir: str | os.PathLike) ->
     Returns one ``{"notebook", "output", "exercises", "cells_stripped"}`` per notebook.
     """
     import nbformat
-
-    from .utils import atomic_path
 
     out = Path(out_dir)
     paths = _notebook_paths(notebooks)
@@ -1010,8 +1002,6 @@ def check_notebook(path: str | os.PathLike, timeout: int = 600, preset: str | No
 
     import nbformat
 
-    from .utils import atomic_path
-
     path = Path(path)
     nb = _read_notebook(path)
     env = {"MMN_PRESET": preset} if preset else {}
@@ -1068,11 +1058,10 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         print(rep.format(), flush=True)
         reports.append(rep)
     if a.json:
-        from .utils import write_json_atomic
 
         write_json_atomic(a.json, [r.to_dict() for r in reports])
     return 0 if all(r.ok for r in reports) else 1
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_stage(main, "exercises"))

@@ -67,11 +67,20 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from . import classes
+from . import classes, mining
+from .checkpoint import default_checkpoint as shipped_checkpoint, load_checkpoint, SHIPPED_CHECKPOINT
+from .dataset import DatasetInfo, ensure_dataset
 from .errors import ConfigError, MissingFileError, MMNWarning
-from .localize import (PAPER_GATE, FrameRecord, build_correspondences, estimate_pose,
-                       estimator_config, pnp_pose_from_camera, pose_errors, summarize)
-from .utils import derive_seed, progress, write_json_atomic, write_text_atomic
+from .geometry import project_pinhole
+from .lidar_map import load_map
+from .localize import (build_correspondences, DEFAULT_SETTINGS, estimate_pose, estimator_config,
+                       FrameRecord, get_settings, mutual_mask, PAPER_GATE, pnp_pose_from_camera,
+                       pose_errors, summarize)
+from .retrieval import embed_test_data, top_k
+from .robotcar import RobotCarRun
+from .utils import derive_seed, progress, run_stage, write_json_atomic, write_text_atomic
+from .world import ensure_world, World
+
 
 #: Every ``DEFAULT_FRAME_STRIDE``-th query image of each test submap (consecutive frames are
 #: 0.3-1 m apart; embedding every SIFT patch is the expensive step on a CPU).
@@ -178,9 +187,7 @@ def project_true(points3d_true: np.ndarray, T_submap_camera_true: np.ndarray, K:
     X = np.asarray(points3d_true, np.float64).reshape(-1, 3)
     T = pnp_pose_from_camera(np.asarray(T_submap_camera_true, np.float64))
     q = X @ T[:3, :3].T + T[:3, 3]
-    z = q[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = q[:, :2] / z[:, None] @ np.asarray(K, np.float64)[:2, :2].T + np.asarray(K)[:2, 2]
+    uv, z = project_pinhole(q, K)
     uv[~(z > 0)] = np.nan
     return uv, z
 
@@ -189,7 +196,6 @@ def frame_inputs(query, truth=None, mining_config=None) -> FrameInputs:
     """A :class:`FrameInputs` from a :class:`mmn.dataset.TestQuery` and the run's
     :class:`mmn.world.GroundTruth` (None: no truth columns). ``mining_config`` (the dataset's
     :class:`mmn.mining.MiningConfig`) gives the truth tolerances (3 px, depth tolerance)."""
-    from . import mining
 
     cfg = mining_config or mining.MiningConfig()
     kp2d = np.asarray(query.keypoints, np.float64)[:, :2].reshape(-1, 2)
@@ -340,17 +346,14 @@ def analyze_frame(fi: FrameInputs, patch_desc: np.ndarray, volume_desc: np.ndarr
     ``patch_desc`` (P, D) and ``volume_desc`` (M, D) are the descriptors of ``fi.kp2d`` and
     ``fi.points3d``. ``settings`` (a :class:`mmn.localize.LocalizationSettings` or its name) makes
     the localisation exactly the evaluation's honest protocol (its K, filters, sampler and
-    threshold, and the same RANSAC seed, so the poses are those :func:`mmn.localize.evaluate`
+    threshold, and the same RANSAC seed, so the poses are those :func:`mmn.evaluation.evaluate`
     reports); None: plain top-``k`` (default 5) with the estimator's own options.
     ``estimator_options`` override both. Never raises on degenerate frames (no patches, empty
     database): they come back failed, with their cause.
     """
-    from .localize import mutual_mask
-    from .retrieval import top_k
 
     cfg = None
     if settings is not None:
-        from .localize import get_settings
 
         cfg = get_settings(settings, k=k)
         k = cfg.k
@@ -648,7 +651,6 @@ class FailureAnalysis:
         if key not in self._submaps:
             sm = None
             if self.world_path is not None and (Path(self.world_path) / "maps" / run).exists():
-                from .lidar_map import load_map
 
                 sm = load_map(Path(self.world_path) / "maps" / run).load_submap(int(submap), ground=False)
             self._submaps[key] = sm
@@ -660,18 +662,15 @@ class FailureAnalysis:
 
 # ================================================================================== entry point
 def default_checkpoint(fallback=None) -> Path:
-    """The shipped checkpoint (:func:`mmn.train.default_checkpoint`), else ``fallback`` when it
+    """The shipped checkpoint (:func:`mmn.checkpoint.default_checkpoint`), else ``fallback`` when it
     exists; raises :class:`MissingFileError` when neither is there."""
-    from . import train
-
-    found = train.default_checkpoint() if hasattr(train, "default_checkpoint") else None
+    found = shipped_checkpoint()
     if found is not None:
-        return Path(found)
+        return found
     if fallback is not None and Path(fallback).is_file():
         return Path(fallback)
-    shipped = getattr(train, "SHIPPED_CHECKPOINT", Path("data/checkpoints/matchnet_small.pt"))
     raise MissingFileError("no checkpoint: the shipped one is missing (train one with "
-                           "'python -m mmn train' and pass --checkpoint)", shipped)
+                           "'python -m mmn train' and pass --checkpoint)", SHIPPED_CHECKPOINT)
 
 
 def analyze(dataset, checkpoint=None, *, model=None, descriptors: Iterable | None = None,
@@ -694,32 +693,25 @@ def analyze(dataset, checkpoint=None, *, model=None, descriptors: Iterable | Non
     ones the evaluation reports; ``k`` overrides its K. ``estimator_options`` override
     :data:`mmn.localize.ESTIMATORS` ``[estimator]``.
 
-    Cost (2 CPU cores, small world, every 10th frame of the held-out traversal, 86 frames):
-    embedding ~4-9 min the first time; from the cache, ~30-60 s of RANSAC (MAGSAC++ runs its
-    100 000 iterations on frames with few correct candidates).
+    Cost: embedding the patches the first time dominates; from the descriptor cache it is RANSAC
+    alone (MAGSAC++ runs all its iterations on frames with few correct candidates).
     """
-    from .dataset import DatasetInfo
-    from .world import World
 
     t0 = time.perf_counter()
     info = dataset if isinstance(dataset, DatasetInfo) else DatasetInfo(dataset)
     rules = rules or CauseRules()
     estimator_config(estimator, **estimator_options)  # fail early on bad options
     if settings == "default":
-        from .localize import DEFAULT_SETTINGS
 
         settings = DEFAULT_SETTINGS
     cfg_settings = None
     if settings is not None:
-        from .localize import get_settings
 
         cfg_settings = get_settings(settings, k=k)
     ckpt_name = None
     if descriptors is None:
-        from .retrieval import embed_test_data
 
         if model is None:
-            from .train import load_checkpoint
 
             checkpoint = Path(checkpoint) if checkpoint is not None else default_checkpoint()
             model, _ = load_checkpoint(checkpoint)
@@ -1017,7 +1009,6 @@ def plot_query(result: FailureAnalysis, index: int, fig=None, max_map_points: in
     image = None
     if result.world_path is not None:
         try:
-            from .robotcar import RobotCarRun
 
             image = RobotCarRun(Path(result.world_path) / f.run).image(f.camera, f.timestamp)
         except Exception as e:  # noqa: BLE001 - a figure must not fail for a missing image
@@ -1063,7 +1054,6 @@ def plot_query(result: FailureAnalysis, index: int, fig=None, max_map_points: in
     cmap = None
     if result.world_path is not None:
         try:
-            from .world import World
 
             cmap = World(result.world_path).truth(f.run).image_class(f.camera, f.timestamp)
         except Exception:  # noqa: BLE001
@@ -1282,8 +1272,6 @@ def main(argv=None, prog=None) -> int:
 
     matplotlib.use("Agg")
     if a.dataset is None:
-        from .dataset import ensure_dataset
-        from .world import ensure_world
 
         info = ensure_dataset(ensure_world(a.preset, seed=a.seed))
         dataset = info.root
@@ -1302,4 +1290,4 @@ def main(argv=None, prog=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_stage(main, "failures"))

@@ -61,6 +61,51 @@ def xyzrpy_from_se3(T: np.ndarray) -> np.ndarray:
     return np.concatenate([T[..., :3, 3], rpy_from_rotation(T[..., :3, :3])], axis=-1)
 
 
+#: The RobotCar mono cameras' intrinsics idealised for synthetic frames (fx = fy = 400 at
+#: 1024 x 1024, principal point at the centre); :func:`scale_intrinsics` gives other sizes.
+ROBOTCAR_MONO_K = np.array([[400.0, 0.0, 512.0], [0.0, 400.0, 512.0], [0.0, 0.0, 1.0]])
+ROBOTCAR_MONO_SIZE = (1024, 1024)   # (height, width)
+
+
+def scale_intrinsics(K: np.ndarray, factor: float) -> np.ndarray:
+    """``K`` of the same lens on an image ``factor`` times as large (focal lengths and principal
+    point scale; the last row stays).
+
+    Example:
+        >>> scale_intrinsics(ROBOTCAR_MONO_K, 288 / 1024)[0]
+        array([112.5,   0. , 144. ])
+    """
+    K = np.array(K, dtype=np.float64)
+    K[:2] *= float(factor)
+    return K
+
+
+def project_pinhole(points_image: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pinhole projection of image-frame points (x right, y down, z forward).
+
+    Args:
+        points_image: (N, 3) points in the image frame.
+        K: (3, 3) intrinsics (no skew).
+
+    Returns:
+        ``(uv (N, 2), z (N,))``: pixel coordinates ``(x/z fx + cx, y/z fy + cy)`` and the depth
+        along the optical axis. Points at or behind ``z = 0`` get inf or NaN pixels: the caller
+        decides which depths count (every caller masks with its own rule).
+
+    Example:
+        >>> project_pinhole(np.array([[1.0, -1.0, 4.0]]), ROBOTCAR_MONO_K)[0]
+        array([[612., 412.]])
+    """
+    q = np.asarray(points_image, np.float64)
+    if q.ndim != 2 or q.shape[1] != 3:
+        raise ValueError(f"points_image must be (N, 3), got {q.shape}")
+    K = np.asarray(K, np.float64)
+    z = q[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = q[:, :2] / z[:, None] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    return uv, z
+
+
 def invert_se3(T: np.ndarray) -> np.ndarray:
     """Inverse of rigid transforms of shape (..., 4, 4), using the rotation's transpose."""
     T = np.asarray(T, dtype=np.float64)

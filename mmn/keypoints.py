@@ -8,20 +8,18 @@ For every point, the scatter matrix of its neighbours within ``salient_radius`` 
 repeated principal direction: a corner or a protrusion, not a plane or a line), and a keypoint when
 its ``l3`` is the largest within ``non_max_radius``. The authors' radii are unknown (their ISS was an
 unreleased C++ program). The kit uses ``salient_radius = 1.0 m`` -- the paper's volume radius, so a
-keypoint is salient at the scale its volume describes -- and ``non_max_radius = 0.3 m``, measured
-(notebook 02, :func:`iss_radius_study` and a mining sweep): against chance, repeatability across
-traversals (at the points' true positions) grows with the salient radius, so small salient radii
-mostly find noise; the non-maximum radius sets how many candidates the mining can choose from, and
-on the tiny world 0.3 m instead of 0.5 m gives ~45 % more mined pairs at the same precision (its 4 m
-suppression keeps the best-supported keypoint anyway), while 0.2 m mostly adds near-duplicate
-volumes to the test-time database. :func:`iss_keypoints` returns the keypoint
+keypoint is salient at the scale its volume describes -- and ``non_max_radius = 0.3 m``, chosen by
+measurement (notebook 02, :func:`iss_radius_study` and a mining sweep; the numbers are in the
+README's "Measured choices"): repeatability across traversals grows with the salient radius, so
+small salient radii mostly find noise; the non-maximum radius sets how many candidates the mining
+can choose from (its 4 m suppression keeps the best-supported keypoint anyway), and a smaller one
+mostly adds near-duplicate volumes to the test-time database. :func:`iss_keypoints` returns the keypoint
 positions *and the index of the map point each comes from* (``submap.true_points[index]`` is then its
 true position), sorted by that index so the output order never depends on threads.
 An optional voxel grid thins dense clouds first (``voxel_m``); it is off by default because the
-push-broom maps are no denser than their ~0.1 m scan spacing: measured on the tiny world
-(:func:`voxel_study`, ``benchmarks/bench_mining.py``), 3-5 cm voxels keep 98-100 % of the keypoints
-but are slower (building the grid and snapping back cost more than they save), and 10 cm voxels
-save ~10 % of the time but move a fifth of the keypoints.
+push-broom maps are no denser than their scan spacing: fine voxels keep the keypoints but cost more
+than they save, coarse ones save time but move keypoints (:func:`voxel_study`,
+``benchmarks/bench_mining.py``).
 
 **SIFT** via OpenCV (``cv2.SIFT_create``) on the grey, demosaiced, undistorted image. Each keypoint keeps
 its position (pixel centres at integer coordinates, as ``mmn.robotcar``), its *scale* ``s = sigma / 1.6``
@@ -37,8 +35,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import classes
 from .errors import DataFormatError
-from .utils import import_open3d
+from .lidar_map import load_map
+from .utils import derive_seed, import_open3d, progress
+
 
 #: OpenCV's SIFT base blur: the scale of a keypoint is ``sigma / SIFT_BASE_SIGMA`` (the authors' s).
 SIFT_BASE_SIGMA = 1.6
@@ -130,10 +131,9 @@ class SiftConfig:
     """OpenCV SIFT settings: OpenCV's defaults (Lowe's) except the contrast threshold.
 
     The authors ran VLFeat's SIFT with its defaults, whose peak threshold is 0 (no contrast filter);
-    OpenCV's 0.04 keeps about 40 % as many keypoints. 0.005 is close to VLFeat's behaviour while still
-    dropping extrema of pure sensor noise; on the small world it gives 30 % more mined pairs at the
-    same mining precision and lifts the share of query images with >= 4 ground-truth pairs from 71 %
-    to 91 % (measured: ``contrast_threshold`` 0.04 / 0.02 / 0.01 / 0.005 on one traversal).
+    OpenCV's 0.04 keeps far fewer keypoints. 0.005 is close to VLFeat's behaviour while still
+    dropping extrema of pure sensor noise; it gives more mined pairs at the same mining precision
+    and more query images with >= 4 ground-truth pairs (the README's "Measured choices").
     """
 
     n_octave_layers: int = 3
@@ -233,12 +233,10 @@ def valid_pixel_mask(camera_model, image_size: tuple[int, int], border_px: int =
     return valid
 
 
-
 # ============================================================================ choosing the radius
 def same_place_submaps(world, run_a: str, run_b: str, max_offset_m: float = 15.0) -> list[tuple[int, int]]:
     """Pairs (submap of ``run_a``, submap of ``run_b``) that cover the same stretch of the route:
     the submap of ``run_b`` whose true origin is nearest, if within ``max_offset_m``."""
-    from .lidar_map import load_map
 
     ma, mb = load_map(world.path / "maps" / run_a), load_map(world.path / "maps" / run_b)
     oa = np.array([np.array(s["origin_true"] or s["origin"])[:3, 3] for s in ma.submaps])
@@ -269,9 +267,6 @@ def iss_radius_study(world, radii=(0.2, 0.3, 0.5, 0.75, 1.0), runs: tuple[str, s
 
     from scipy.spatial import cKDTree
 
-    from .lidar_map import load_map
-    from .utils import derive_seed
-
     run_a, run_b = runs or tuple(world.train_runs[:2])
     pairs = pairs if pairs is not None else same_place_submaps(world, run_a, run_b)
     ma, mb = load_map(world.path / "maps" / run_a), load_map(world.path / "maps" / run_b)
@@ -281,7 +276,6 @@ def iss_radius_study(world, radii=(0.2, 0.3, 0.5, 0.75, 1.0), runs: tuple[str, s
         wa = sa.true_points.astype(np.float64) @ sa.origin_true[:3, :3].T + sa.origin_true[:3, 3]
         wb = sb.true_points.astype(np.float64) @ sb.origin_true[:3, :3].T + sb.origin_true[:3, 3]
         clouds.append((sa.points, wa, sb.points, wb, cKDTree(wb)))
-    from .utils import progress
 
     base = base or IssConfig()
     rows = []
@@ -349,8 +343,6 @@ def gravity_aligned(points: np.ndarray, T_ned_submap: np.ndarray) -> np.ndarray:
 def plot_submap_keypoints(submap, kp: Keypoints3D, max_points: int = 30000, fig=None):
     """A submap (coloured by true class) and its ISS keypoints (black), in a 3D and a top view."""
     import matplotlib.pyplot as plt
-
-    from . import classes
 
     fig = fig or plt.figure(figsize=(14, 5.5))
     pts = gravity_aligned(submap.points, submap.origin)

@@ -35,8 +35,9 @@ from . import classes
 from .errors import ConfigError, DataFormatError, MissingFileError, MMNWarning
 from .geometry import invert_se3
 from .pointcloud import read_cloud, write_cloud
-from .robotcar import InsTable, RobotCarRun, read_ins
-from .utils import import_open3d, progress, read_json, rng, write_json_atomic
+from .robotcar import InsTable, read_ins, RobotCarRun
+from .utils import import_open3d, progress, read_json, rng, run_stage, write_json_atomic
+
 
 INDEX_FORMAT = "mmn-lidar-map/1"
 
@@ -623,7 +624,7 @@ def main(argv=None, prog=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_stage(main, "map"))
 
 
 # ==================================================================================== figures

@@ -57,7 +57,6 @@ former into the latter. :func:`camera_pose_from_pnp` converts a PnP result into 
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -66,11 +65,18 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from .errors import ConfigError
-from .geometry import invert_se3, make_se3, rotation_angle, rpy_from_rotation
-from .retrieval import top_k
+from .errors import ConfigError, DataFormatError
+from .geometry import (invert_se3, make_se3, project_pinhole, ROBOTCAR_MONO_K, ROBOTCAR_MONO_SIZE,
+                       rotation_angle, rotation_from_axis_angle, rpy_from_rotation, se3_from_xyzrpy)
+from .keypoints import SIFT_BASE_SIGMA, SiftConfig, to_grey, valid_pixel_mask
+from .lidar_map import load_map
+from .mining import depth_buffer, is_occluded, nearest_within, visible_in_depth_map, zbuffer_depth_at
+from .pose_voting import (camera_height_above_ground, gravity_in_image, GroundModel, RankVerifier,
+                          vote_pose, VoteConfig, VotePrior)
+from .retrieval import pairwise_sq_distances, top_k
 from .robotcar import G_CAMERA_IMAGE
 from .utils import derive_seed, rng
+
 
 # ------------------------------------------------------------------------------- configuration
 #: Success gates (translation m, rotation degrees); the first is the paper's (Sattler et al.).
@@ -192,10 +198,9 @@ def reprojection_residuals(T_image_world: np.ndarray, points2d: np.ndarray, poin
     """Pixel distance between ``points2d`` and the projection of ``points3d``; inf behind the camera."""
     T = np.asarray(T_image_world, np.float64)
     q = np.asarray(points3d, np.float64) @ T[:3, :3].T + T[:3, 3]
-    z = q[:, 2]
     res = np.full(len(q), np.inf)
-    front = z > 1e-9
-    uv = q[front, :2] / z[front, None] @ np.asarray(K, np.float64)[:2, :2].T + np.asarray(K)[:2, 2]
+    front = q[:, 2] > 1e-9
+    uv, _ = project_pinhole(q[front], K)
     res[front] = np.linalg.norm(uv - np.asarray(points2d, np.float64)[front], axis=1)
     return res
 
@@ -282,7 +287,6 @@ def estimator_config(estimator: str, **overrides) -> dict[str, Any]:
 
 def vote_config(conf: Mapping[str, Any]):
     """The :class:`mmn.pose_voting.VoteConfig` of an ``ESTIMATORS["vote"]``-style dict (checked)."""
-    from .pose_voting import VoteConfig
 
     extra = {k: conf[k] for k in ("peaks", "yaw_bins", "cell_m") if k in conf}
     return VoteConfig(reproj_px=float(conf["reproj_px"]), min_support=int(conf["min_inliers"]),
@@ -375,7 +379,6 @@ def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray,
 
 
 def _estimate_vote(p2, p3, K, conf, prior, patch_ids, point_ids, t0, fail) -> PoseResult:
-    from .pose_voting import vote_pose
 
     n = len(p2)
     if prior is None:
@@ -1007,7 +1010,6 @@ def mutual_mask(patch_desc: np.ndarray, volume_desc: np.ndarray, topk_idx: np.nd
                 k_back: int = 1) -> np.ndarray:
     """(P, K) bool: candidate (patch p, volume v) is kept when p is among the ``k_back`` nearest
     patches of v as well (mutual nearest neighbours; uses descriptors only, no ground truth)."""
-    from .retrieval import pairwise_sq_distances
 
     idx = np.asarray(topk_idx, np.int64)
     P = len(idx)
@@ -1134,8 +1136,6 @@ def _sift_descriptors(grey: np.ndarray, kp: np.ndarray | None = None, mask=None,
     ``kp`` is None, else computed at the given keypoints (scale = sigma / 1.6, as the kit stores)."""
     import cv2
 
-    from .keypoints import SIFT_BASE_SIGMA, SiftConfig
-
     sift = detector if detector is not None else SiftConfig().create()
     if kp is None:
         m = None if mask is None else (np.asarray(mask) > 0).astype(np.uint8)
@@ -1161,7 +1161,6 @@ def _sift_descriptors(grey: np.ndarray, kp: np.ndarray | None = None, mask=None,
 def query_sift_descriptors(query) -> np.ndarray:
     """(P, 128) SIFT descriptors of a :class:`mmn.dataset.TestQuery`'s keypoints (NaN rows where
     OpenCV could not describe one)."""
-    from .keypoints import to_grey
 
     if len(query.keypoints) == 0:
         return np.zeros((0, 128), np.float32)
@@ -1188,9 +1187,6 @@ def build_sift_map(world, run: str, submap: int, points3d: np.ndarray, image_siz
     association, making the baseline weaker than a real one). The query side stays honest: its
     SIFT descriptors are matched to the map's with top-K, no ground truth.
     """
-    from .keypoints import SiftConfig, to_grey, valid_pixel_mask
-    from .lidar_map import load_map
-    from .mining import depth_buffer, is_occluded, nearest_within, visible_in_depth_map, zbuffer_depth_at
 
     cfg = config or SiftMapConfig()
     lmap = load_map(world.path / "maps" / run)
@@ -1276,7 +1272,6 @@ def sift_map_topk(query_desc: np.ndarray, sift_map: SiftMap, num_keypoints: int,
     padded with its last candidate repeated at infinite distance is avoided: the columns are cut
     to the smallest count). Query rows OpenCV could not describe (NaN) get no candidates.
     """
-    from .retrieval import pairwise_sq_distances
 
     P = len(query_desc)
     if P == 0 or len(sift_map) == 0:
@@ -1299,199 +1294,6 @@ def sift_map_topk(query_desc: np.ndarray, sift_map: SiftMap, num_keypoints: int,
 
 
 # ============================================================================ evaluation driver
-@dataclass
-class Evaluation:
-    """Every frame record of one evaluation run (all protocols and estimators on the same frames),
-    the retrieval recall of the same frames, and what was run (``info``)."""
-
-    records: list
-    recall: dict
-    info: dict
-
-    def select(self, protocol: str | None = None, estimator: str | None = None) -> list:
-        return [r for r in self.records if (protocol is None or r.protocol == protocol)
-                and (estimator is None or r.estimator == estimator)]
-
-    @property
-    def estimators(self) -> list[str]:
-        return list(self.info["estimators"])
-
-    @property
-    def protocols(self) -> list[str]:
-        return list(self.info["protocols"])
-
-    def summary(self, protocol: str, estimator: str | None = None) -> dict:
-        return summarize(self.select(protocol, estimator or self.estimators[0]))
-
-    def summaries(self, estimator: str | None = None) -> dict[str, dict]:
-        """``{protocol: summary}`` for one estimator (default: the first)."""
-        return {p: self.summary(p, estimator) for p in self.protocols}
-
-    def table(self, estimator: str | None = None, markdown: bool = True, by_traversal: bool = True) -> str:
-        """A Table I-style table: one row per (traversal, protocol), then the totals."""
-        est = estimator or self.estimators[0]
-        rows = {}
-        recs = self.select(estimator=est)
-        trav = sorted({r.frame.get("traversal") for r in recs})
-        if by_traversal and len(trav) > 1:
-            for (t, p), g in group_records(recs, ("traversal", "protocol")).items():
-                rows[(t, PROTOCOL_SHORT.get(p, p))] = summarize(g)
-        for p in self.protocols:
-            rows[("all" if len(trav) > 1 else (trav[0] if trav else "-"), PROTOCOL_SHORT.get(p, p))] = \
-                self.summary(p, est)
-        return format_table(rows, markdown=markdown)
-
-    def plot_curves(self, estimator: str | None = None, **kwargs):
-        est = estimator or self.estimators[0]
-        return plot_success_curves({PROTOCOL_SHORT.get(p, p): self.select(p, est) for p in self.protocols},
-                                   title=kwargs.pop("title", f"{est}: ratio of localised frames"), **kwargs)
-
-    def results(self, estimator: str | None = None) -> dict:
-        """The demo's ``results.json`` content: ``{"protocols": {protocol: summary}, ...}``."""
-        est = estimator or self.estimators[0]
-        out = {"protocols": self.summaries(est), "estimator": est,
-               "by_estimator": {e: self.summaries(e) for e in self.estimators},
-               "recall": self.recall, "info": self.info}
-        return _finite(json.loads(json.dumps(out, default=_json_default)))
-
-    def records_json(self) -> list[dict]:
-        return [r.to_dict() for r in self.records]
-
-
-PROTOCOL_SHORT = {"honest": "honest", "paper": "paper (oracle-filtered)", "oracle": "oracle (GT pairs)",
-                  "random": "random descriptors", "sift_map": "SIFT map"}
-
-
-def _finite(o):
-    """NaN and infinities -> None, recursively (strict JSON)."""
-    if isinstance(o, float):
-        return o if math.isfinite(o) else None
-    if isinstance(o, dict):
-        return {k: _finite(v) for k, v in o.items()}
-    if isinstance(o, list):
-        return [_finite(v) for v in o]
-    return o
-
-
-def _json_default(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.generic):
-        return o.item()
-    return str(o)
-
-
-def evaluate(dataset_root, model, *, traversal: str | None = None,
-             protocols: Sequence[str] = ALL_PROTOCOLS, estimators: Sequence[str] = ("magsac",),
-             settings: str | LocalizationSettings | Mapping | None = None, k: int | None = None,
-             frame_stride: int = 1, seed: int = 0, cache_dir=None, sift_map: SiftMapConfig | None = None,
-             show_progress: bool | None = None, on_frame=None, likelihood=None,
-             gravity_noise_deg: float = 0.0) -> Evaluation:
-    """Localise every evaluated query image of the test data under every protocol and estimator.
-
-    ``dataset_root``: a built dataset (:func:`mmn.dataset.ensure_dataset`); ``model``: a loaded
-    MatchNet (:func:`mmn.train.load_checkpoint`). ``traversal`` None evaluates the world's held-out
-    traversal (see :func:`mmn.retrieval.evaluation_submaps`); ``frame_stride`` every n-th query image
-    of each submap (1: all; the choice is recorded in ``info``). Per submap the volumes are embedded
-    once (``cache_dir`` keeps descriptors on disk), each query's patches once; the same top-K serves
-    honest, paper and the recall; ``random`` draws random descriptors per frame; ``sift_map`` builds
-    the SIFT map of the submap (:func:`build_sift_map`). Errors are measured against the query's
-    INS pose in the submap frame (the paper's reference; the submap is built from the same INS).
-
-    Degenerate frames never raise: an image without keypoints or a submap without volumes gives
-    recorded failures (``too_few_correspondences``) for every protocol. ``on_frame(records)`` is
-    called after each frame (for live displays).
-
-    The ``vote`` estimator (:mod:`mmn.pose_voting`) also reads each submap's ground from the world's
-    maps and the rig's camera height from the mapping traversals' maps; ``likelihood`` (a
-    :class:`mmn.pose_voting.MatchLikelihood` or its JSON file, e.g. the checkpoint's
-    :func:`mmn.pose_voting.checkpoint_likelihood`) verifies its honest and random poses with every
-    descriptor rank (None: by inlier count); ``gravity_noise_deg`` simulates an IMU's tilt error
-    (:class:`VoteContext`).
-    """
-    import time as _time
-
-    from .dataset import DatasetInfo
-    from .retrieval import embed_test_data, evaluation_submaps, frames_per_submap, recall_curve
-    from .utils import progress
-    from .world import World
-
-    cfg = get_settings(settings, k=k)
-    protocols = tuple(protocols)
-    for p in protocols:
-        if p not in ALL_PROTOCOLS:
-            raise ConfigError(f"unknown protocol {p!r}; choose from {ALL_PROTOCOLS}")
-    estimators = tuple(estimators)
-    for e in estimators:
-        estimator_config(e)
-    info_ds = DatasetInfo(dataset_root)
-    units = evaluation_submaps(dataset_root, traversal)
-    world = World(info_ds.world_path) if "sift_map" in protocols else None
-    use_vote = any(e in PRIOR_ESTIMATORS for e in estimators)
-    vote_info = None
-    if likelihood is not None and not hasattr(likelihood, "log_lr"):
-        from .pose_voting import MatchLikelihood
-
-        likelihood = MatchLikelihood.load(likelihood)
-    if use_vote:
-        test_run = info_ds.meta["world"].get("test_run")
-        mapping_runs = [r for r in info_ds.meta["world"]["runs"] if r not in {u[0] for u in units}] or \
-            [r for r in info_ds.meta["world"]["runs"] if r != test_run]
-        camera_height = rig_camera_height(info_ds.world_path, mapping_runs)
-        vote_info = {"camera_height_m": camera_height, "camera_height_from": mapping_runs[:1],
-                     "gravity": "the query's INS roll and pitch (no heading, no position)",
-                     "verification": ("match likelihood of every descriptor rank (honest, random); inlier "
-                                      "count (paper, oracle, sift_map)") if likelihood is not None
-                     else "inlier count among the candidates (no match likelihood given)",
-                     "likelihood": None if likelihood is None else likelihood.source,
-                     "gravity_noise_deg": float(gravity_noise_deg)}
-    t_start = _time.perf_counter()
-    records: list[FrameRecord] = []
-    done_submaps = []
-    timing = {"embed_s": 0.0, "sift_map_s": 0.0, "pnp_s": 0.0}
-    frames_total = 0
-    quiet = True if show_progress is False else None
-    bar = progress(total=sum(len(range(0, n, int(frame_stride)))
-                             for n in frames_per_submap(dataset_root, units)),
-                   desc="localising query images", unit="image", disable=quiet)
-    t_embed = _time.perf_counter()
-    for sd in embed_test_data(model, dataset_root, submaps=units, frame_stride=frame_stride,
-                              cache_dir=cache_dir, seed=seed, show_progress=False):
-        timing["embed_s"] += _time.perf_counter() - t_embed
-        done_submaps.append(sd)
-        frames_total += sd.frames_total
-        smap = None
-        if "sift_map" in protocols:
-            t0 = _time.perf_counter()
-            smap = build_sift_map(world, sd.run, sd.submap, sd.points3d, sd.queries[0].image_size,
-                                  sd.queries[0].points3d_true, config=sift_map)
-            timing["sift_map_s"] += _time.perf_counter() - t0
-        vote = (VoteContext(submap_ground(info_ds.world_path, sd.run, sd.submap), camera_height, likelihood,
-                            gravity_noise_deg) if use_vote else None)
-        for q, pd in zip(sd.queries, sd.patch_desc):
-            frame_recs = localize_test_query(q, pd, sd.volume_desc, protocols=protocols,
-                                             estimators=estimators, settings=cfg, seed=seed,
-                                             sift_map=smap, vote=vote)
-            timing["pnp_s"] += sum(r.time_s for r in frame_recs)
-            records.extend(frame_recs)
-            bar.update(1)
-            if on_frame is not None:
-                on_frame(frame_recs)
-        t_embed = _time.perf_counter()
-    bar.close()
-    recall = recall_curve(done_submaps)
-    evaluated = sum(len(sd.queries) for sd in done_submaps)
-    info = {"dataset": str(info_ds.root), "world": str(info_ds.world_path),
-            "traversal": traversal or info_ds.meta["world"].get("test_run"),
-            "submaps": [[sd.run, sd.submap] for sd in done_submaps],
-            "frames_total": frames_total, "frames_evaluated": evaluated, "frame_stride": int(frame_stride),
-            "protocols": list(protocols), "estimators": list(estimators), "settings": cfg.to_dict(),
-            "reference_pose": "INS pose of the query in the submap frame (as the paper)",
-            "sift_map": asdict(sift_map or SiftMapConfig()) if "sift_map" in protocols else None,
-            "vote": vote_info,
-            "model": {"descriptor_dim": int(model.config.descriptor_dim), "preset": model.config.preset},
-            "seed": int(seed), "time_s": _time.perf_counter() - t_start, "timing_s": timing}
-    return Evaluation(records=records, recall=recall, info=info)
 
 
 def localize_test_query(query, patch_desc: np.ndarray, volume_desc: np.ndarray, *,
@@ -1574,13 +1376,10 @@ class VoteContext:
     def prior(self, query, patch_desc=None, volume_desc=None, random_key=None, seed: int = 0):
         """The :class:`mmn.pose_voting.VotePrior` of ``query``; a verifier from ``patch_desc`` (the
         query's descriptors) or from the random baseline's descriptors drawn with ``random_key``."""
-        from .pose_voting import RankVerifier, VotePrior, gravity_in_image
-        from .retrieval import pairwise_sq_distances
 
         R_submap_image = np.asarray(query.T_submap_camera)[:3, :3] @ G_CAMERA_IMAGE[:3, :3]
         gravity = gravity_in_image(R_submap_image, self.ground.E[2])
         if self.gravity_noise_deg:
-            from .geometry import rotation_from_axis_angle
 
             axis = np.cross(gravity, rng(seed, "gravity-noise", query.image_id).normal(size=3))
             axis *= math.radians(self.gravity_noise_deg) / np.linalg.norm(axis)
@@ -1604,9 +1403,6 @@ class VoteContext:
 
 def submap_ground(world_path, run: str, submap: int):
     """The :class:`mmn.pose_voting.GroundModel` of a map's submap (its removed ground points)."""
-    from .errors import DataFormatError
-    from .lidar_map import load_map
-    from .pose_voting import GroundModel
 
     lmap = load_map(Path(world_path) / "maps" / run)
     sm = lmap.load_submap(int(submap), ground=True)
@@ -1622,9 +1418,6 @@ def rig_camera_height(world_path, runs: Sequence[str], max_submaps: int = 2) -> 
     A constant of the rig (its mounting height), measured on the mapping traversals' own maps and
     INS poses, never on the traversal being localised.
     """
-    from .errors import DataFormatError
-    from .lidar_map import load_map
-    from .pose_voting import GroundModel, camera_height_above_ground
 
     heights = []
     for run in runs:
@@ -1650,14 +1443,13 @@ def rig_camera_height(world_path, runs: Sequence[str], max_submaps: int = 2) -> 
 
 # ============================================================================== synthetic frames
 # Small generators with a known answer, for the tests, the benchmark and notebook 06.
-SYNTHETIC_K = np.array([[400.0, 0.0, 512.0], [0.0, 400.0, 512.0], [0.0, 0.0, 1.0]])  # RobotCar mono
-SYNTHETIC_IMAGE_SIZE = (1024, 1024)  # (height, width)
+SYNTHETIC_K = ROBOTCAR_MONO_K                 # synthetic frames: the RobotCar mono camera
+SYNTHETIC_IMAGE_SIZE = ROBOTCAR_MONO_SIZE     # (height, width)
 
 
 def synthetic_camera_pose(g: np.random.Generator) -> np.ndarray:
     """A vehicle-like ``T_world_camera`` in a submap-like NED frame: within 30 m of the origin,
     1.5-2.5 m above the ground (z down), any heading, a few degrees of pitch and roll."""
-    from .geometry import se3_from_xyzrpy
 
     xyz = [g.uniform(-30, 30), g.uniform(-30, 30), -g.uniform(1.5, 2.5)]
     rpy = [g.normal(0, 0.03), g.normal(0, 0.03), g.uniform(-np.pi, np.pi)]
@@ -1724,8 +1516,7 @@ def synthetic_query(seed: int = 0, key: Any = 0, num_patches: int = 300, num_vol
     Descriptors are simulated, not learned: volumes get random unit descriptors; a matchable patch
     gets its volume's descriptor plus Gaussian noise of norm ~``descriptor_noise``, an unmatchable
     one a random descriptor. Retrieval is real (:func:`mmn.retrieval.top_k`), so ranks and
-    distances are consistent. The defaults give recall@1 ~ 0.13, recall@5 ~ 0.33, recall@10 ~ 0.43
-    and ~4 % correct candidates at K = 5.
+    distances are consistent.
     """
     g = rng(seed, "synthetic-query", key)
     T = synthetic_camera_pose(g)
@@ -1754,94 +1545,4 @@ def synthetic_query(seed: int = 0, key: Any = 0, num_patches: int = 300, num_vol
 
 
 # ==================================================================================== command line
-def resolve_dataset(path=None, preset: str | None = None, seed: int = 0):
-    """A :class:`mmn.dataset.DatasetInfo` from a dataset folder, a world folder (its dataset is
-    built if missing) or a preset and seed (the world is generated if missing)."""
-    from pathlib import Path
 
-    from . import dataset as D
-    from . import world as W
-
-    if path is not None:
-        p = Path(path)
-        if (p / "dataset.json").exists():
-            return D.DatasetInfo(p)
-        if (p / "world.json").exists():
-            return D.ensure_dataset(W.World(p))
-        from .errors import MissingFileError
-
-        raise MissingFileError("neither a dataset (dataset.json) nor a world (world.json) folder", p)
-    if preset is None:
-        raise ConfigError("give a dataset or world folder, or --preset (and --seed)")
-    return D.ensure_dataset(W.ensure_world(preset, seed=seed))
-
-
-def build_parser(prog: str | None = None):
-    import argparse
-
-    ap = argparse.ArgumentParser(
-        prog=prog, description="Top-K recall and camera localisation on the held-out test data "
-        "(honest and paper protocols, oracle / random / SIFT-map baselines).")
-    ap.add_argument("path", nargs="?", default=None, help="a dataset folder or a world folder")
-    ap.add_argument("--preset", default=None, help="world preset instead of a folder (tiny, small, full)")
-    ap.add_argument("--seed", type=int, default=0, help="world seed (with --preset)")
-    ap.add_argument("--checkpoint", default=None, help="MatchNet checkpoint (default: the shipped one)")
-    ap.add_argument("--k", type=int, default=None, help="top-K candidates per patch (default 5)")
-    ap.add_argument("--estimator", default="magsac",
-                    help="comma-separated: magsac, epnp, vote (gravity-aware pose voting; default magsac)")
-    ap.add_argument("--likelihood", default=None,
-                    help="vote's match likelihood file (default: the one beside the checkpoint, if any)")
-    ap.add_argument("--gravity-noise-deg", type=float, default=0.0,
-                    help="vote: tilt each query's up direction by this angle (an IMU's error; default 0)")
-    ap.add_argument("--protocols", default=",".join(ALL_PROTOCOLS),
-                    help=f"comma-separated subset of {','.join(ALL_PROTOCOLS)} (default all)")
-    ap.add_argument("--settings", default=None, help=f"named localisation settings: {', '.join(SETTINGS)}")
-    ap.add_argument("--traversal", default=None,
-                    help="test traversal: default the held-out one; 'all', 'mapping' or a run name")
-    ap.add_argument("--frame-stride", type=int, default=1, help="evaluate every n-th query image (default 1)")
-    ap.add_argument("--out", default=None, help="output folder (default runs/evaluate-<dataset name>)")
-    ap.add_argument("--no-progress", action="store_true", help="no progress bars")
-    return ap
-
-
-def main(argv=None, prog: str | None = None) -> int:
-    """``python -m mmn evaluate``: writes results.json (+ records, table, figures) into --out."""
-    import os
-    from pathlib import Path
-
-    import torch
-
-    from .demo import resolve_checkpoint, write_outputs
-    from .train import load_checkpoint
-
-    args = build_parser(prog).parse_args(argv)
-    if args.no_progress:
-        os.environ["MMN_PROGRESS"] = "0"
-    protocols = tuple(p.strip() for p in args.protocols.split(",") if p.strip())
-    estimators = tuple(e.strip() for e in args.estimator.split(",") if e.strip())
-    info = resolve_dataset(args.path, args.preset, args.seed)
-    ckpt = resolve_checkpoint(args.checkpoint)
-    model, _ = load_checkpoint(ckpt)
-    if torch.get_num_threads() > 2:
-        torch.set_num_threads(2)
-    likelihood = args.likelihood
-    if likelihood is None and any(e in PRIOR_ESTIMATORS for e in estimators):
-        from .pose_voting import checkpoint_likelihood
-
-        likelihood = checkpoint_likelihood(ckpt, model)
-    out = Path(args.out) if args.out else Path("runs") / f"evaluate-{info.world_path.name}"
-    ev = evaluate(info.root, model, traversal=args.traversal, protocols=protocols, estimators=estimators,
-                  settings=args.settings, k=args.k, frame_stride=args.frame_stride,
-                  cache_dir=out / "descriptors", show_progress=False if args.no_progress else None,
-                  likelihood=likelihood, gravity_noise_deg=args.gravity_noise_deg)
-    write_outputs(ev, out)
-    for e in ev.estimators:
-        print(f"\n{e}, top-{ev.info['settings']['k']}, {ev.info['frames_evaluated']} of "
-              f"{ev.info['frames_total']} frames:\n")
-        print(ev.table(e, markdown=False))
-    print(f"\nwrote {out / 'results.json'}")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

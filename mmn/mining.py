@@ -41,9 +41,9 @@ projection, for keypoints matched in at least ``test_min_views`` frames.
 is visible in that image (the true depth map shows no surface in front of the keypoint's true
 position) and its true position, projected with the true camera pose, lies within 3 px of the SIFT
 keypoint. Both the kept data (occlusion test on) and the same mining without the test are scored,
-so the report always says what the test changes. Every rule counts what it rejected. Measured with
-``python -m mmn dataset``: 97.4 % with the test and 84.0 % without on the tiny world (693 training
-pairs), 96.8 % and 85.6 % on the small one (12,525 training pairs; pairs of every split). Nearly all remaining errors are visible keypoints whose true projection
+so the report always says what the test changes (``python -m mmn dataset`` prints both; the README
+has the measured values). Every rule counts what it rejected. Nearly all remaining errors are
+visible keypoints whose true projection
 lies 3-4 px from the SIFT keypoint: the simulated INS drifts a few centimetres in the seconds between
 a scan and an image, which moves projections by 0.3-0.5 px and decides matches at the edge of the
 3 px rule (the finer the image, the more pixels the same drift). The occlusion margin (0.3 m) and
@@ -68,8 +68,10 @@ import numpy as np
 from . import classes
 from .errors import ConfigError, MMNWarning
 from .geometry import invert_se3, rotation_angle
-from .keypoints import IssConfig, SiftConfig, iss_keypoints, sift_keypoints, valid_pixel_mask
+from .keypoints import iss_keypoints, IssConfig, sift_keypoints, SiftConfig, to_grey, valid_pixel_mask
+from .lidar_map import load_map
 from .utils import derive_seed, progress
+
 
 #: fx of the paper's cameras (RobotCar mono_left/right, 1024x1024): pixel lengths are given for it.
 REFERENCE_FX = 400.0
@@ -306,8 +308,6 @@ def grey_variance(image: np.ndarray, xy: np.ndarray, side: np.ndarray) -> np.nda
     """Grey-level variance inside each patch square (the authors' test-time texture filter), from
     integral images: every patch in O(1)."""
     import cv2
-
-    from .keypoints import to_grey
 
     grey = to_grey(image).astype(np.float64)
     h, w = grey.shape
@@ -808,9 +808,9 @@ def precision_summary(cat: dict, rows: np.ndarray, cfg: MiningConfig) -> dict:
 
 def track_priority(cat: dict, rows: np.ndarray, num_tracks: int, cfg: MiningConfig) -> np.ndarray:
     """Who wins the 3D suppression (the paper does not say). ``"margin"``: the sum over a track's
-    observations of ``match_radius_px - distance`` -- more views and tighter matches (measured on the
-    tiny world: +1 point of mining precision for 7 % fewer pairs than ``"views"``, the number of
-    views alone)."""
+    observations of ``match_radius_px - distance`` -- more views and tighter matches (on the tiny
+    world a little more precise, for a few fewer pairs, than ``"views"``, the number of views
+    alone)."""
     track = cat["cand"][rows]
     if cfg.track_priority == "views":
         return count_views(track, cat["frame"][rows], num_tracks).astype(np.float64)
@@ -1007,7 +1007,6 @@ def plot_rejections(counts: dict, ax=None):
 def sweep(world, configs: dict, submaps: list[tuple[str, int]]) -> list[dict]:
     """Mine the same submaps with several configurations (``{label: MiningConfig}``) and compare:
     pairs, volumes, ISS keypoints with a volume (the test-time database) and the precision."""
-    from .lidar_map import load_map
 
     maps, truths = {}, {}
     rows = []

@@ -32,8 +32,8 @@ Loss (paper Eq. 1)
     mining (:func:`hardest_negative_distances`) and every in-batch negative (:func:`all_negative_terms`)
     are options beyond the paper.
 
-Presets (:data:`PRESETS`): ``paper`` (the exact configuration), ``cpu`` (the students' default, chosen
-by measurement to train at >= 1,500 triplets/min on 2 CPU cores, see ``benchmarks/bench_train.py``)
+Presets (:data:`PRESETS`): ``paper`` (the exact configuration), ``cpu`` (the students' default, sized
+by ``benchmarks/bench_train.py`` to train in minutes on 2 CPU cores)
 and ``tiny`` (CI). Each states in ``differs_from_paper`` how it departs from the paper.
 
 ``python -m mmn.network --preset cpu`` prints parameter counts and the shapes through both branches.
@@ -52,6 +52,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .errors import CheckpointError, ConfigError, DataFormatError, MissingFileError
+from .utils import progress as progress_bar
+
 
 # ImageNet statistics. Caffe VGG: BGR means on the 0-255 scale; torchvision: RGB on the 0-1 scale.
 CAFFE_BGR_MEAN = (103.939, 116.779, 123.68)
@@ -423,8 +425,8 @@ class MatchNet(nn.Module):
         """Descriptors (n, D) float32 of uint8 RGB patches (n, 3, H, W) (numpy or torch), eval mode.
 
         Runs an inference copy of the image branch (:func:`fold_batch_norm`, channels-last memory):
-        the same descriptors to float rounding, ~1.7x faster on a 2-core CPU
-        (``benchmarks/bench_embed.py``)."""
+        the same descriptors to float rounding, faster on a CPU (``benchmarks/bench_embed.py``
+        measures by how much)."""
         branch = fold_batch_norm(self.image_branch).to(memory_format=torch.channels_last)
         return self._embed(branch, patches, batch_size, progress, "patches", channels_last=True)
 
@@ -435,7 +437,6 @@ class MatchNet(nn.Module):
 
     def _embed(self, branch: nn.Module, data, batch_size: int, progress: bool, what: str,
                channels_last: bool = False) -> np.ndarray:
-        from .utils import progress as progress_bar
 
         n = len(data)
         out = np.zeros((n, self.config.descriptor_dim), np.float32)

@@ -39,8 +39,12 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ConfigError, DataFormatError, MissingFileError
-from .geometry import make_se3, rotation_from_axis_angle
+from .checkpoint import model_digest
+from .errors import ConfigError, DataFormatError, MissingFileError, MMNWarning
+from .geometry import (make_se3, project_pinhole, ROBOTCAR_MONO_K, ROBOTCAR_MONO_SIZE,
+                       rotation_from_axis_angle, scale_intrinsics)
+from .utils import write_json_atomic
+
 
 LIKELIHOOD_FORMAT = "mmn-match-likelihood/1"
 
@@ -188,7 +192,6 @@ class MatchLikelihood:
         return {"format": LIKELIHOOD_FORMAT, **asdict(self)}
 
     def save(self, path) -> Path:
-        from .utils import write_json_atomic
 
         path = Path(path)
         write_json_atomic(path, self.to_dict())
@@ -267,7 +270,7 @@ class RankVerifier:
         if not vis.any() or not len(self.keypoints):
             return 0.0, np.zeros((0, 2), np.int64)
         vi = np.flatnonzero(vis)
-        uv = pc[vi, :2] / z[vi, None] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+        uv, _ = project_pinhole(pc[vi], K)
         if self.image_size is not None:
             h, w = self.image_size[:2]
             inside = (uv[:, 0] > -0.5) & (uv[:, 1] > -0.5) & (uv[:, 0] < w - 0.5) & (uv[:, 1] < h - 0.5)
@@ -389,8 +392,8 @@ class VoteResult:
 def _project(R, c, X, K):
     pc = (X - c) @ R
     z = pc[:, 2]
-    zs = np.where(np.abs(z) < 1e-9, 1e-9, z)
-    return pc[:, :2] / zs[:, None] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]], z
+    uv, _ = project_pinhole(np.c_[pc[:, :2], np.where(np.abs(z) < 1e-9, 1e-9, z)], K)   # no 0 / 0
+    return uv, z
 
 
 def _pose(x, Ra, E):
@@ -562,8 +565,9 @@ def vote_pose(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, gravity
 
 
 # ====================================================================== a synthetic street
-SYNTHETIC_K = np.array([[112.5, 0.0, 144.0], [0.0, 112.5, 144.0], [0.0, 0.0, 1.0]])  # small preset
-SYNTHETIC_IMAGE_SIZE = (288, 288)
+# synthetic streets: the RobotCar mono camera at the small preset's 288 x 288
+SYNTHETIC_STREET_IMAGE_SIZE = (288, 288)
+SYNTHETIC_STREET_K = scale_intrinsics(ROBOTCAR_MONO_K, SYNTHETIC_STREET_IMAGE_SIZE[0] / ROBOTCAR_MONO_SIZE[0])
 
 
 @dataclass
@@ -610,10 +614,10 @@ def synthetic_street(seed: int = 0, num_correct: int = 40, num_outliers: int = 3
     level = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
     tilt = rotation_from_axis_angle([roll, 0.0, 0.0]) @ rotation_from_axis_angle([0.0, pitch, 0.0])
     R_a = yaw_rotation(yaw) @ tilt @ level
-    K = SYNTHETIC_K.copy()
-    h, w = SYNTHETIC_IMAGE_SIZE
+    K = SYNTHETIC_STREET_K.copy()
+    h, w = SYNTHETIC_STREET_IMAGE_SIZE
     pc = (facade_a - centre_a) @ R_a
-    uv = pc[:, :2] / pc[:, 2:3] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    uv, _ = project_pinhole(pc, K)
     vis = np.flatnonzero((pc[:, 2] > 1) & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] < w) & (uv[:, 1] < h))
     pick = g.choice(vis, size=min(num_correct, len(vis)), replace=False)
     p2 = uv[pick] + g.normal(scale=pixel_noise, size=(len(pick), 2))
@@ -626,7 +630,7 @@ def synthetic_street(seed: int = 0, num_correct: int = 40, num_outliers: int = 3
     up = Q @ np.array([0.0, 0.0, 1.0])
     R_s = Q @ R_a
     return SyntheticStreet(points2d=P2[perm], points3d=(P3 @ Q.T)[perm], correct=correct[perm], K=K,
-                           image_size=SYNTHETIC_IMAGE_SIZE, gravity_image=gravity_in_image(R_s, up),
+                           image_size=SYNTHETIC_STREET_IMAGE_SIZE, gravity_image=gravity_in_image(R_s, up),
                            ground=GroundModel.from_points(ground_a @ Q.T, up), camera_height_m=camera_height_m,
                            R_world_image=R_s, centre=Q @ centre_a, map_points=facade_a @ Q.T)
 
@@ -638,41 +642,6 @@ def likelihood_path(checkpoint) -> Path:
     return p.with_name(p.stem + ".likelihood.json")
 
 
-def fit_match_likelihood(model, dataset_root, *, traversal: str = "mapping", frame_stride: int = 3,
-                         cache_dir=None, show_progress: bool | None = None) -> MatchLikelihood:
-    """Fit a checkpoint's :class:`MatchLikelihood` on the ground-truth pairs of the validation slice.
-
-    ``traversal`` "mapping" (default): the test submaps of the mapping traversals -- the slice the
-    kit chooses its localisation settings on, disjoint from the held-out traversal (refused).
-    Every ``frame_stride``-th query image; the rank of each ground-truth volume among all volumes of
-    its submap, by descriptor distance, becomes a quantile.
-    """
-    from .dataset import DatasetInfo
-    from .retrieval import embed_test_data, evaluation_submaps, model_digest, pairwise_sq_distances
-
-    info = DatasetInfo(dataset_root)
-    test_run = info.meta["world"].get("test_run")
-    units = evaluation_submaps(dataset_root, traversal)
-    if any(u[0] == test_run for u in units):
-        raise ConfigError(f"the match likelihood must not be fitted on the held-out traversal {test_run} "
-                          "(use traversal='mapping')")
-    quantiles, frames = [], 0
-    for sd in embed_test_data(model, dataset_root, submaps=units, frame_stride=frame_stride,
-                              cache_dir=cache_dir, show_progress=show_progress):
-        for q, pd in zip(sd.queries, sd.patch_desc):
-            frames += 1
-            gt = np.asarray(q.gt_pairs, np.int64).reshape(-1, 2)
-            if not len(gt) or not len(pd):
-                continue
-            qm = rank_quantiles(pairwise_sq_distances(pd[np.unique(gt[:, 0])], sd.volume_desc))
-            row = np.searchsorted(np.unique(gt[:, 0]), gt[:, 0])
-            quantiles.append(qm[row, gt[:, 1]])
-    q = np.concatenate(quantiles) if quantiles else np.zeros(0)
-    source = {"checkpoint_digest": model_digest(model), "dataset": str(info.root), "traversal": traversal,
-              "submaps": [list(u) for u in units], "frames": frames, "frame_stride": int(frame_stride)}
-    return MatchLikelihood.fit(q, source=source)
-
-
 def checkpoint_likelihood(checkpoint, model=None) -> MatchLikelihood | None:
     """The match likelihood stored beside ``checkpoint`` (None when there is none).
 
@@ -680,14 +649,11 @@ def checkpoint_likelihood(checkpoint, model=None) -> MatchLikelihood | None:
     """
     import warnings
 
-    from .errors import MMNWarning
-
     path = likelihood_path(checkpoint)
     if not path.exists():
         return None
     lik = MatchLikelihood.load(path)
     if model is not None:
-        from .retrieval import model_digest
 
         digest = model_digest(model)
         if lik.source.get("checkpoint_digest") != digest:
@@ -696,52 +662,3 @@ def checkpoint_likelihood(checkpoint, model=None) -> MatchLikelihood | None:
             return None
     return lik
 
-
-def build_parser(prog: str | None = None):
-    import argparse
-
-    ap = argparse.ArgumentParser(
-        prog=prog, description="Fit a checkpoint's match likelihood (the vote estimator's verification) "
-        "on the validation slice: the test submaps of the mapping traversals, never the held-out one.")
-    ap.add_argument("path", nargs="?", default=None, help="a dataset folder or a world folder")
-    ap.add_argument("--preset", default=None, help="world preset instead of a folder (tiny, small, full)")
-    ap.add_argument("--seed", type=int, default=0, help="world seed (with --preset)")
-    ap.add_argument("--checkpoint", default=None, help="MatchNet checkpoint (default: the shipped one)")
-    ap.add_argument("--frame-stride", type=int, default=3, help="every n-th query image (default 3)")
-    ap.add_argument("--out", default=None, help="output file (default: beside the checkpoint)")
-    ap.add_argument("--no-progress", action="store_true", help="no progress bars")
-    return ap
-
-
-def main(argv=None, prog: str | None = None) -> int:
-    """``python -m mmn calibrate``: writes ``<checkpoint>.likelihood.json`` (or --out)."""
-    import sys
-
-    import torch
-
-    from .demo import resolve_checkpoint
-    from .localize import resolve_dataset
-    from .train import load_checkpoint
-
-    args = build_parser(prog).parse_args(argv)
-    info = resolve_dataset(args.path, args.preset, args.seed)
-    ckpt = resolve_checkpoint(args.checkpoint)
-    model, _ = load_checkpoint(ckpt)
-    if torch.get_num_threads() > 2:
-        torch.set_num_threads(2)
-    lik = fit_match_likelihood(model, info.root, frame_stride=args.frame_stride,
-                               cache_dir=info.root / "cache" / "descriptors",
-                               show_progress=False if args.no_progress else None)
-    lik.source["checkpoint"] = str(ckpt)
-    lik.source["command"] = " ".join(["python -m mmn calibrate", *(sys.argv[1:] if argv is None else argv)])
-    out = lik.save(args.out or likelihood_path(ckpt))
-    print(f"{lik.pairs} ground-truth pairs of {lik.source['frames']} validation images "
-          f"({len(lik.source['submaps'])} submaps); log likelihood ratio per rank-quantile bin:")
-    for e, v in zip(lik.edges, lik.log_lr):
-        print(f"  q >= {e:<6g} {v:+.2f}")
-    print(f"chance pairing: {lik.expected_chance_score():+.2f} per patch hit; wrote {out}")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -14,11 +14,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Mapping, Sequence
+from typing import Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 
+from .checkpoint import model_digest
+from .dataset import _load_npy, DatasetInfo, load_test_queries
 from .errors import ConfigError
+from .utils import atomic_path, progress
 
 
 def pairwise_sq_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -99,7 +102,6 @@ def evaluation_submaps(dataset_root, traversal: str | None = None) -> list[tuple
     name: that run's test submaps; ``"mapping"``: the test submaps of every *other* traversal
     (the kit's validation slice for localisation settings, disjoint from the held-out traversal).
     """
-    from .dataset import DatasetInfo
 
     info = DatasetInfo(dataset_root)
     units = [(e["run"], int(e["submap"])) for e in info.units("test")]
@@ -119,7 +121,6 @@ def evaluation_submaps(dataset_root, traversal: str | None = None) -> list[tuple
 
 def frames_per_submap(dataset_root, submaps: Sequence[tuple[str, int]]) -> list[int]:
     """Query images of each (run, submap) of the test split, read from the index (cheap)."""
-    from .dataset import DatasetInfo, _load_npy
 
     info = DatasetInfo(dataset_root)
     want = {(r, int(s)) for r, s in submaps}
@@ -132,13 +133,6 @@ def stride_indices(n: int, frame_stride: int = 1) -> np.ndarray:
     if int(frame_stride) < 1:
         raise ConfigError(f"frame_stride must be >= 1, got {frame_stride}")
     return np.arange(0, int(n), int(frame_stride))
-
-
-def model_digest(model) -> str:
-    """A short digest of a model's parameters (keys the descriptor cache)."""
-    from .train import parameter_hash
-
-    return parameter_hash(model)[:16]
 
 
 def _embed(fn, data, dim: int, batch_size: int) -> np.ndarray:
@@ -161,8 +155,6 @@ def embed_test_data(model, dataset_root, traversal: str | None = None, frame_str
     the same model and stride reads them back). Empty databases and images without keypoints give
     (0, D) descriptor arrays, never an error.
     """
-    from .dataset import load_test_queries
-    from .utils import atomic_path, progress
 
     units = list(submaps) if submaps is not None else evaluation_submaps(dataset_root, traversal)
     dim = int(model.config.descriptor_dim)
@@ -271,44 +263,5 @@ def plot_recall_curves(curves: Mapping[str, dict], ax=None, chance: bool = True,
 
 
 # ============================================================================ Table II (D study)
-def compare_dimensions(checkpoints: Mapping[int, Any], dataset_root, *, traversal: str | None = None,
-                       frame_stride: int = 1, k: int = 5, estimator: str = "magsac",
-                       protocols: Sequence[str] = ("honest", "paper"), cache_dir=None,
-                       show_progress: bool | None = None) -> dict[int, dict]:
-    """The paper's Table II: for each descriptor dimension D, a checkpoint (path or loaded model)
-    evaluated on the same test frames: recall@1/5/10 and, per protocol, the localisation summary
-    (:func:`mmn.localize.summarize`). Returns ``{D: {"recall": recall_curve(...),
-    "protocols": {protocol: summary}, "checkpoint": str}}``; :func:`format_dimension_table`
-    prints it. Training the checkpoints is not this function's job.
-    """
-    from . import localize
-    from .train import load_checkpoint
-
-    rows = {}
-    for D, ckpt in sorted(checkpoints.items()):
-        model = ckpt if hasattr(ckpt, "embed_patches") else load_checkpoint(ckpt)[0]
-        if int(model.config.descriptor_dim) != int(D):
-            raise ConfigError(f"checkpoint for D={D} has descriptor_dim {model.config.descriptor_dim}")
-        ev = localize.evaluate(dataset_root, model, traversal=traversal, frame_stride=frame_stride,
-                               k=k, estimators=(estimator,), protocols=tuple(protocols),
-                               cache_dir=cache_dir, show_progress=show_progress)
-        rows[int(D)] = {"recall": ev.recall, "checkpoint": str(ckpt) if not hasattr(ckpt, "embed_patches")
-                        else "(model)", "protocols": {p: ev.summary(p, estimator) for p in protocols}}
-    return rows
 
 
-def format_dimension_table(rows: Mapping[int, dict], protocol: str = "honest") -> str:
-    """Markdown table like the paper's Table II for one protocol, recall beside it."""
-    lines = [f"| D | Test frames | Success frames | Success | Avg inliers | Avg T err (m) | "
-             f"Avg R err (deg) | recall@1 | recall@5 | recall@10 |",
-             "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
-    f = lambda v, fmt: "–" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, fmt)  # noqa: E731
-    for D, row in rows.items():
-        s = row["protocols"][protocol]
-        rec = dict(zip(row["recall"]["ks"], row["recall"]["recall"]))
-        lines.append(f"| {D} | {s['frames']} | {s['successes']} | "
-                     f"{f(None if s['success_rate'] is None else 100 * s['success_rate'], '.1f')} % | "
-                     f"{f(s['mean_inliers_success'], '.1f')} | {f(s['mean_t_m_success'], '.2f')} | "
-                     f"{f(s['mean_r_deg_success'], '.2f')} | {f(rec.get(1), '.3f')} | "
-                     f"{f(rec.get(5), '.3f')} | {f(rec.get(10), '.3f')} |")
-    return "\n".join(lines) + f"\n\nprotocol: {protocol}; averages over successes at (10 m, 45 deg).\n"

@@ -28,9 +28,10 @@ from pathlib import Path
 import numpy as np
 
 from .errors import DataFormatError, MissingFileError, OutOfRangeError
-from .geometry import (invert_se3, quat_from_rotation, rotation_from_quat, se3_from_xyzrpy, slerp,
-                       xyzrpy_from_se3, make_se3)
+from .geometry import (invert_se3, make_se3, quat_from_rotation, rotation_from_quat, se3_from_xyzrpy,
+                       slerp, xyzrpy_from_se3)
 from .utils import atomic_path
+
 
 INS_COLUMNS = ("timestamp", "ins_status", "latitude", "longitude", "altitude", "northing", "easting",
                "down", "utm_zone", "velocity_north", "velocity_east", "velocity_down", "roll", "pitch",

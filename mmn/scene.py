@@ -39,8 +39,8 @@ from scipy.spatial import cKDTree
 
 from . import classes
 from .errors import ConfigError, DataFormatError, MissingFileError
-from .utils import atomic_path, import_open3d
-from .utils import rng as make_rng
+from .utils import atomic_path, import_open3d, rng as make_rng
+
 
 UP = np.array([0.0, 0.0, -1.0])  # NED: up is -z
 C = classes.ID

@@ -2,8 +2,8 @@
 
 One process on CPU or GPU, or data-parallel through ``torchrun`` (gloo on CPU, nccl with CUDA):
 
-    python -m mmn train --data DATASET_DIR --preset cpu --out runs/cpu
-    torchrun --nproc_per_node 4 -m mmn.train --data DATASET_DIR --preset paper --out runs/paper
+    python -m mmn train --data DATASET_DIR --model-preset cpu --out runs/cpu
+    torchrun --nproc_per_node 4 -m mmn.train --data DATASET_DIR --model-preset paper --out runs/paper
 
 What a step does: a batch of triplets (anchor patch, positive volume, negative volume) from
 ``mmn.dataset.TripletDataset``; volume augmentation as in the authors' code (a random rotation about
@@ -44,7 +44,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
 import json
 import math
 import os
@@ -62,13 +61,17 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, DistributedSampler
 
-from . import network
-from .errors import CheckpointError, ConfigError, DependencyError, MissingFileError, MMNWarning
+from . import __version__, network
+from .dataset import RetrievalSet, TripletDataset
+from .errors import ConfigError, MissingFileError, MMNWarning
+from .checkpoint import (CHECKPOINT_FORMAT, export_checkpoint, load_model_state, parameter_hash,
+                         read_checkpoint, save_checkpoint)
 from .network import MatchNet, ModelConfig
-from .retrieval import chance_recall_at_k, recall_at_k
-from .utils import atomic_path, derive_seed, progress, rng, write_json_atomic, write_text_atomic
+from .retrieval import chance_recall_at_k, rank_of_true, recall_at_k, top_k
+from .utils import (atomic_path, derive_seed, progress, rng, run_stage, write_json_atomic,
+                    write_text_atomic)
 
-CHECKPOINT_FORMAT = "mmn-matchnet-checkpoint/1"
+
 PAPER_LEARNING_RATE = 6e-5
 
 # Optimisation defaults per model preset. The paper: batch 64, Adam 6e-5, 20 epochs (authors' code).
@@ -139,7 +142,7 @@ class TrainConfig:
 
     def command_line(self) -> str:
         """An equivalent ``python -m mmn train`` command."""
-        args = ["python", "-m", "mmn", "train", "--data", self.data, "--preset", self.preset, "--out", self.out]
+        args = ["python", "-m", "mmn", "train", "--data", self.data, "--model-preset", self.preset, "--out", self.out]
         defaults = TrainConfig()
         for f in dataclasses.fields(self):
             if f.name in ("data", "preset", "out", "progress"):
@@ -462,10 +465,6 @@ def open_datasets(config: TrainConfig, num_points: int, with_val: bool = True):
     root = Path(spec)
     if not root.exists():
         raise MissingFileError("dataset folder not found (build it with 'python -m mmn dataset')", root)
-    try:
-        from .dataset import RetrievalSet, TripletDataset
-    except ImportError as e:
-        raise DependencyError(f"mmn.dataset is not available ({e}); use --data synthetic:N meanwhile") from e
     train_set = TripletDataset(root, split="train", num_points=num_points,
                                exclude_false_negatives=config.exclude_false_negatives, seed=config.seed)
     val_set = RetrievalSet(root, split=config.val_split, num_points=num_points) if with_val else None
@@ -545,16 +544,6 @@ class ResumableDistributedSampler(DistributedSampler):
         return max(0, self.per_replica - self.start)
 
 
-def parameter_hash(model: torch.nn.Module) -> str:
-    """sha256 over the bit patterns of all parameters (not buffers: batch-norm running statistics are
-    per rank between DDP's broadcasts), in registration order."""
-    h = hashlib.sha256()
-    for name, t in model.named_parameters():
-        h.update(name.encode())
-        h.update(t.detach().cpu().contiguous().view(torch.uint8).numpy().tobytes() if t.numel() else b"")
-    return h.hexdigest()
-
-
 # ------------------------------------------------------------------------------------- checkpoints
 def _rng_states() -> dict:
     np_state = np.random.get_state()
@@ -575,96 +564,6 @@ def _set_rng_states(states: dict) -> None:
     random.setstate((3, tuple(states["python"]), None))
     if "cuda" in states and torch.cuda.is_available() and len(states["cuda"]) == torch.cuda.device_count():
         torch.cuda.set_rng_state_all(states["cuda"])
-
-
-def save_checkpoint(path: str | os.PathLike, payload: dict) -> Path:
-    """Write a checkpoint atomically (temporary name, then rename)."""
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
-    return path
-
-
-def read_checkpoint(path: str | os.PathLike, map_location=None) -> dict:
-    """A checkpoint's dict, loaded with ``weights_only=True``; clear errors for missing or foreign files."""
-    path = Path(path)
-    if not path.exists():
-        raise MissingFileError("checkpoint not found", path)
-    try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as e:
-        raise CheckpointError(f"not a readable weights-only torch checkpoint ({type(e).__name__}: {e})", path) from e
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        found = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
-        raise CheckpointError(f"not an mmn MatchNet checkpoint (format {found!r}, expected {CHECKPOINT_FORMAT!r})", path)
-    for key in ("model_state", "model_config"):
-        if key not in ckpt:
-            raise CheckpointError(f"checkpoint lacks {key!r}", path)
-    return ckpt
-
-
-ARCHITECTURE_FIELDS = ("descriptor_dim", "image_width", "point_width", "input_tnet", "feature_tnet", "batch_norm")
-
-
-def load_model_state(model: MatchNet, ckpt: dict | str | os.PathLike) -> MatchNet:
-    """Load a checkpoint's weights into ``model``; a :class:`CheckpointError` says what does not fit."""
-    path = None
-    if not isinstance(ckpt, dict):
-        path, ckpt = ckpt, read_checkpoint(ckpt, map_location="cpu")
-    stored = ckpt["model_config"]
-    diffs = [f"{k}: checkpoint {stored.get(k)!r}, model {getattr(model.config, k)!r}"
-             for k in ARCHITECTURE_FIELDS if stored.get(k) != getattr(model.config, k)]
-    if diffs:
-        raise CheckpointError("checkpoint does not fit the model (different architecture): " + "; ".join(diffs), path)
-    try:
-        model.load_state_dict(ckpt["model_state"], strict=True)
-    except RuntimeError as e:
-        raise CheckpointError(f"checkpoint weights do not fit the model: {e}", path) from e
-    # the input normalisation is part of what the weights expect
-    model.image_branch.input_norm = stored.get("input_norm", model.config.input_norm)
-    model.config = model.config.replace(input_norm=model.image_branch.input_norm)
-    return model
-
-
-#: The checkpoint shipped with the kit (trained by ``python -m mmn train`` on the small world; the
-#: command, seed and metrics are recorded inside it and in ``data/checkpoints/README.md``).
-SHIPPED_CHECKPOINT = Path(__file__).resolve().parent.parent / "data" / "checkpoints" / "matchnet_small.pt"
-
-
-def default_checkpoint() -> Path | None:
-    """The shipped checkpoint's path (``$MMN_CHECKPOINT`` overrides it), or None when absent."""
-    env = os.environ.get("MMN_CHECKPOINT")
-    path = Path(env) if env else SHIPPED_CHECKPOINT
-    return path if path.is_file() else None
-
-
-def load_checkpoint(path: str | os.PathLike, map_location=None) -> tuple[MatchNet, dict]:
-    """Rebuild the model from a checkpoint's stored config and load its weights: ``(model, ckpt)``."""
-    ckpt = read_checkpoint(path, map_location=map_location)
-    try:
-        config = ModelConfig.from_dict(ckpt["model_config"])
-    except (ConfigError, TypeError) as e:
-        raise CheckpointError(f"checkpoint has an invalid model config ({e})", path) from e
-    model = MatchNet(config)
-    load_model_state(model, ckpt)
-    if map_location is not None:
-        model.to(map_location)
-    model.eval()
-    return model, ckpt
-
-
-def export_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, half: bool = True,
-                      extra_metrics: dict | None = None) -> Path:
-    """A small inference-only copy (no optimiser or RNG state; fp16 weights by default) to ship."""
-    ckpt = read_checkpoint(src, map_location="cpu")
-    state = {k: (v.half() if half and v.is_floating_point() else v) for k, v in ckpt["model_state"].items()}
-    slim = {k: ckpt[k] for k in ("format", "model_config", "train_config", "metrics", "command", "seed",
-                                 "epoch", "step", "versions") if k in ckpt}
-    slim["model_state"] = state
-    slim["exported_from"] = os.fspath(src)
-    if extra_metrics:
-        slim["metrics"] = {**slim.get("metrics", {}), **extra_metrics}
-    return save_checkpoint(dst, slim)
 
 
 # -------------------------------------------------------------------------------------- validation
@@ -766,7 +665,6 @@ def validation_triplets(root: str | os.PathLike, num_points: int, split: str = "
     Negatives are any other volume of the split but never one within 2 m of the positive's keypoint
     (``exclude_false_negatives``): a histogram of d_neg should not contain the same place seen again.
     """
-    from .dataset import TripletDataset
 
     return TripletDataset(root, split=split, num_points=num_points, seed=seed, negatives="any",
                           exclude_false_negatives=True)
@@ -814,7 +712,6 @@ def nearest_neighbours(model: MatchNet, val_set, n: int = 4, k: int = 3, seed: i
     rank of the true volume among all volumes of the submap) and ``volumes`` (k + 1, N, 3): the
     retrieved volumes then the true one (for :func:`plot_nearest_neighbours`).
     """
-    from .retrieval import rank_of_true, top_k
 
     groups = [g for g in val_set.groups if len(g["patches"]) and len(g["volumes"])]
     if not groups:
@@ -878,47 +775,8 @@ def plot_nearest_neighbours(examples: list[dict], fig=None):
     return fig
 
 
-def checkpoint_report(path: str | os.PathLike | None) -> str:
-    """What a checkpoint records: how it was trained and every recall it carries, chance beside.
-
-    ``path`` None or missing gives a one-line note instead of an error (notebooks show the shipped
-    checkpoint when it exists: :func:`default_checkpoint`).
-    """
-    if path is None:
-        return "no shipped checkpoint yet (mmn.train.default_checkpoint() is None): nothing to show"
-    path = Path(path)
-    if not path.is_file():
-        return f"no checkpoint at {path}: nothing to show"
-    ckpt = read_checkpoint(path, map_location="cpu")
-    mc = ckpt["model_config"]
-    lines = [f"checkpoint {path.name}: preset {mc.get('preset')}, D={mc.get('descriptor_dim')}, "
-             f"epoch {ckpt.get('epoch')}, step {ckpt.get('step')}, seed {ckpt.get('seed')}",
-             f"command: {ckpt.get('command', '?')}"]
-
-    def walk(prefix: str, m) -> None:
-        if not isinstance(m, dict):
-            return
-        if "recall@1" in m:
-            line = f"{prefix or 'metrics'}: recall@1 {m['recall@1']:.3f}"
-            if "chance@1" in m:
-                line += f" (chance {m['chance@1']:.3f})"
-            if "recall@5" in m:
-                line += f", recall@5 {m['recall@5']:.3f}"
-                if "chance@5" in m:
-                    line += f" (chance {m['chance@5']:.3f})"
-            if "queries" in m:
-                line += f", {m['queries']} queries"
-            lines.append(line)
-        for key, value in m.items():
-            walk(f"{prefix}/{key}" if prefix else str(key), value)
-
-    walk("", ckpt.get("metrics") or {})
-    return "\n".join(lines)
-
-
 # ---------------------------------------------------------------------------------------- training
 def _versions() -> dict:
-    from . import __version__
 
     return {"mmn": str(__version__), "torch": str(torch.__version__), "numpy": str(np.__version__)}
 
@@ -1229,7 +1087,10 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
                                 formatter_class=Formatter)
     p.add_argument("--data", default="synthetic:2000",
                    help="dataset folder written by 'python -m mmn dataset', or synthetic:N")
-    p.add_argument("--preset", default="cpu", choices=sorted(TRAIN_PRESETS), help="model + training preset")
+    p.add_argument("--model-preset", default="cpu", choices=sorted(TRAIN_PRESETS), dest="preset",
+                   help="model + training preset (--preset elsewhere names a world preset)")
+    p.add_argument("--preset", dest="preset", choices=sorted(TRAIN_PRESETS),
+                   help=argparse.SUPPRESS)      # the flag's name before the rename: recorded commands run
     p.add_argument("--out", default="runs/matchnet", help="run folder (checkpoints, logs, figure)")
     p.add_argument("--descriptor-dim", type=int, default=None, help="D (paper: 64, 128, 256); preset's if omitted")
     p.add_argument("--epochs", type=int, default=None, help="preset's if omitted")
@@ -1287,4 +1148,4 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_stage(main, "train"))

@@ -7,13 +7,14 @@ import hashlib
 import json
 import math
 import os
+import sys
 import tempfile
 from pathlib import Path
 from typing import Any, Iterable, Iterator
 
 import numpy as np
 
-from .errors import DependencyError, MissingFileError
+from .errors import DataFormatError, DependencyError, MissingFileError, MMNError
 
 
 # --------------------------------------------------------------------------------------- writing
@@ -67,15 +68,20 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
 
 
 def write_json_atomic(path: str | os.PathLike, obj: Any, indent: int = 1) -> None:
-    write_text_atomic(path, json.dumps(obj, indent=indent, default=_json_default) + "\n")
+    write_text_atomic(path, json.dumps(obj, indent=indent, default=json_default) + "\n")
 
 
-def _json_default(o: Any) -> Any:
+def json_default(o: Any, strict: bool = True) -> Any:
+    """``json.dumps``'s ``default`` for the kit's values: arrays become lists, numpy scalars
+    Python numbers, paths strings; anything else raises ``TypeError`` (``strict``) or becomes its
+    ``str`` (``strict=False``: records that carry free-form objects)."""
     if isinstance(o, np.ndarray):
         return o.tolist()
     if isinstance(o, np.generic):
         return o.item()
     if isinstance(o, Path):
+        return str(o)
+    if not strict:
         return str(o)
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
@@ -109,7 +115,6 @@ def read_json(path: str | os.PathLike) -> Any:
     path = Path(path)
     if not path.exists():
         raise MissingFileError("file not found", path)
-    from .errors import DataFormatError
 
     try:
         return json.loads(path.read_text())
@@ -171,3 +176,21 @@ def import_open3d():
             hint = " Install it with 'pip install open3d-cpu' (or 'open3d'; never both)."
         raise DependencyError(f"cannot import open3d ({msg}).{hint}") from e
     return o3d
+
+
+# ------------------------------------------------------------------------------------ stages
+def run_stage(main, stage: str, argv: list[str] | None = None) -> int:
+    """Run a stage's ``main(argv, prog)`` as ``python -m mmn <stage>`` does, so that
+    ``python -m mmn.<module>`` behaves the same: an :class:`~mmn.errors.MMNError` becomes one line
+    ``mmn <stage>: error: ...`` on stderr and exit status 1.
+
+    Example:
+        >>> run_stage(lambda argv, prog: 0, "world", [])
+        0
+    """
+    try:
+        rc = main(argv, prog=f"python -m mmn {stage}")
+    except MMNError as e:
+        print(f"mmn {stage}: error: {e}", file=sys.stderr)
+        return 1
+    return int(rc or 0)

@@ -72,13 +72,16 @@ from pathlib import Path
 
 import numpy as np
 
+from . import __version__
 from .errors import ConfigError, DataFormatError, MissingFileError, MMNWarning
 from .geometry import invert_se3, make_se3, rotation_from_rpy, xyzrpy_from_se3
-from .robotcar import (CameraModel, G_CAMERA_IMAGE, RobotCarRun, Rig, SDK_EXTRINSICS, read_ins,
-                       write_camera_model, write_extrinsics, write_ins, write_raw_image,
+from .robotcar import (CameraModel, G_CAMERA_IMAGE, mosaic, read_ins, Rig, RobotCarRun, SDK_EXTRINSICS,
+                       write_camera_model, write_extrinsics, write_ins, write_lms_scan, write_raw_image,
                        write_timestamps)
+from .scene import build_city, CityConfig, Scene
 from .utils import (atomic_path, data_root, derive_seed, import_open3d, progress, read_json, rng,
-                    round_floats, temporary_environ, write_json_atomic)
+                    round_floats, run_stage, temporary_environ, write_json_atomic)
+
 
 FORMAT = "mmn-world/1"
 CAMERAS = ("mono_left", "mono_right")
@@ -1172,15 +1175,8 @@ def plan_run(city, config: WorldConfig, cond: Conditions, seed: int, index: int)
 _WORKER: dict = {}
 
 
-def _city_module():
-    from . import scene
-
-    return scene
-
-
 def _build_city(config: WorldConfig, seed: int):
-    mod = _city_module()
-    return mod.build_city(mod.CityConfig.preset(config.city), seed)
+    return build_city(CityConfig.preset(config.city), seed)
 
 
 def _worker_init(config_dict: dict, seed: int, out: str, nthreads: int) -> None:
@@ -1205,7 +1201,7 @@ def _worker_scene(name: str):
 
 def load_scene(path):
     """Read a ``scene.npz`` (``mmn.scene.Scene.load``: local frame, with its appearance)."""
-    return _city_module().Scene.load(path)
+    return Scene.load(path)
 
 
 def _worker_optics(cam: str) -> _CameraOptics:
@@ -1236,7 +1232,6 @@ class _Work:
 
 
 def _lidar_task(w: _Work) -> dict:
-    from .robotcar import write_lms_scan
 
     scene, rc = _worker_scene(w.run)
     rays0, t0 = _RAYS_CAST[0], time.process_time()
@@ -1292,8 +1287,6 @@ def _write_raw(path: Path, raw: np.ndarray, comp) -> None:
         write_raw_image(path, np.repeat(raw[:, :, None], 3, axis=2), "rggb")
         return
     import cv2
-
-    from .robotcar import mosaic
 
     mos = mosaic(np.repeat(raw[:, :, None], 3, axis=2), "rggb")   # == raw, as write_raw_image does
     with atomic_path(path) as tmp:
@@ -1598,7 +1591,6 @@ def generate_world(out, preset: str = "small", seed: int = 0, runs: int | None =
 
 
 def _version() -> str:
-    from . import __version__
 
     return __version__
 
@@ -1885,4 +1877,4 @@ def main(argv=None, prog=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_stage(main, "world"))

@@ -46,6 +46,8 @@ import numpy as np
 
 from .errors import DataFormatError, MissingFileError
 from .robotcar import read_camera_model, read_ins, read_lms_scan
+from .utils import run_stage
+
 
 IGNORED = ("README.md",)            # notes a person keeps beside a world
 
@@ -440,12 +442,5 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     return 0 if report.ok else 1
 
 
-if __name__ == "__main__":  # pragma: no cover
-    from .errors import MMNError
-    import sys
-
-    try:
-        sys.exit(main())
-    except MMNError as e:
-        print(f"mmn compare: error: {e}", file=sys.stderr)
-        sys.exit(1)
+if __name__ == "__main__":
+    raise SystemExit(run_stage(main, "compare"))

@@ -1,5 +1,5 @@
 """The end-to-end demo and `python -m mmn evaluate` on the mining fixture world (mmn.demo,
-mmn.localize.evaluate): results.json's shape, the oracle against ground truth, the SIFT map,
+mmn.evaluation.evaluate): results.json's shape, the oracle against ground truth, the SIFT map,
 and degenerate test data (an empty database, an image without keypoints) through the driver."""
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ import torch
 
 from mmn import dataset as D
 from mmn import demo
+from mmn import calibration, checkpoint as C, evaluation as E
 from mmn import localize as L
 from mmn import train as T
 from mmn.errors import CheckpointError, ConfigError, MissingFileError, MMNWarning
@@ -188,7 +189,7 @@ def test_empty_database_and_image_without_keypoints_through_the_driver(info, tmp
     root, units = _degenerate_copy(info, tmp_path)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", MMNWarning)
-        ev = L.evaluate(root, untrained_model(), frame_stride=12, estimators=("magsac", "epnp", "vote"),
+        ev = E.evaluate(root, untrained_model(), frame_stride=12, estimators=("magsac", "epnp", "vote"),
                         settings=FAST, show_progress=False)
     assert ev.info["frames_evaluated"] > 0
     empty_db = [r for r in ev.records if r.frame["submap"] == units[0]["submap"]]
@@ -203,14 +204,14 @@ def test_empty_database_and_image_without_keypoints_through_the_driver(info, tmp
 
 def test_evaluate_cli_writes_results(info, checkpoint, tmp_path, capsys):
     out = tmp_path / "ev"
-    rc = L.main([str(info.root), "--checkpoint", str(checkpoint), "--protocols", "honest,oracle",
+    rc = E.main([str(info.root), "--checkpoint", str(checkpoint), "--protocols", "honest,oracle",
                  "--frame-stride", "24", "--k", "3", "--out", str(out), "--no-progress"])
     assert rc == 0
     res = json.loads((out / "results.json").read_text())
     assert set(res["protocols"]) == {"honest", "oracle"} and res["info"]["settings"]["k"] == 3
     assert "wrote" in capsys.readouterr().out
     with pytest.raises(MissingFileError):
-        L.main([str(tmp_path / "nothing"), "--checkpoint", str(checkpoint)])
+        E.main([str(tmp_path / "nothing"), "--checkpoint", str(checkpoint)])
 
 
 def test_calibrate_then_vote_through_the_cli(info, checkpoint, tmp_path, capsys):
@@ -218,7 +219,7 @@ def test_calibrate_then_vote_through_the_cli(info, checkpoint, tmp_path, capsys)
     from mmn import pose_voting as V
 
     lik_file = tmp_path / "lik.json"
-    assert V.main([str(info.root), "--checkpoint", str(checkpoint), "--frame-stride", "4",
+    assert calibration.main([str(info.root), "--checkpoint", str(checkpoint), "--frame-stride", "4",
                    "--out", str(lik_file), "--no-progress"]) == 0
     lik = V.MatchLikelihood.load(lik_file)
     test_run = info.meta["world"]["test_run"]
@@ -227,15 +228,15 @@ def test_calibrate_then_vote_through_the_cli(info, checkpoint, tmp_path, capsys)
     ck = tmp_path / "c.pt"
     shutil.copy(checkpoint, ck)
     shutil.copy(lik_file, V.likelihood_path(ck))
-    model, _ = T.load_checkpoint(ck)
+    model, _ = C.load_checkpoint(ck)
     assert V.checkpoint_likelihood(ck, model).log_lr == lik.log_lr
     with pytest.warns(MMNWarning, match="fitted for weights"):
         assert V.checkpoint_likelihood(ck, untrained_model()) is None
     assert V.checkpoint_likelihood(tmp_path / "none.pt") is None
     with pytest.raises(ConfigError):
-        V.fit_match_likelihood(untrained_model(), info.root, traversal=test_run)
+        calibration.fit_match_likelihood(untrained_model(), info.root, traversal=test_run)
     out = tmp_path / "ev"
-    assert L.main([str(info.root), "--checkpoint", str(checkpoint), "--protocols", "honest,random,oracle",
+    assert E.main([str(info.root), "--checkpoint", str(checkpoint), "--protocols", "honest,random,oracle",
                    "--estimator", "vote", "--likelihood", str(lik_file), "--frame-stride", "24",
                    "--out", str(out), "--no-progress"]) == 0
     res = json.loads((out / "results.json").read_text())
@@ -246,10 +247,10 @@ def test_calibrate_then_vote_through_the_cli(info, checkpoint, tmp_path, capsys)
 
 
 def test_demo_needs_a_checkpoint(tmp_path, monkeypatch):
-    monkeypatch.setattr(T, "default_checkpoint", lambda: None, raising=False)
+    monkeypatch.setattr(C, "default_checkpoint", lambda: None, raising=False)
     with pytest.raises(CheckpointError):
-        demo.resolve_checkpoint(None)
+        C.resolve_checkpoint(None)
     with pytest.raises(MissingFileError):
-        demo.resolve_checkpoint(tmp_path / "missing.pt")
-    assert demo.choose_stride(100, 120) == 1 and demo.choose_stride(792, 120) == 7
-    assert demo.default_out("small", 3).as_posix() == "runs/demo-small-seed3"
+        C.resolve_checkpoint(tmp_path / "missing.pt")
+    assert E.choose_stride(100, 120) == 1 and E.choose_stride(792, 120) == 7
+    assert demo.default_out("small-seed3").as_posix() == "runs/demo-small-seed3"

@@ -55,3 +55,19 @@ def test_rotation_angle(rng):
     axis /= np.linalg.norm(axis)
     for ang in (0.0, 1e-7, 0.3, 2.0, np.pi - 1e-6):
         assert g.rotation_angle(g.rotation_from_axis_angle(axis * ang)) == pytest.approx(ang, abs=1e-9)
+
+
+def test_pinhole_projection_and_scaled_intrinsics():
+    K = g.scale_intrinsics(g.ROBOTCAR_MONO_K, 288 / 1024)
+    np.testing.assert_allclose(K, [[112.5, 0, 144], [0, 112.5, 144], [0, 0, 1]])
+    assert g.ROBOTCAR_MONO_K[0, 0] == 400.0                          # the constant is not changed
+    rng = np.random.default_rng(0)
+    X = rng.uniform([-5, -5, 1], [5, 5, 30], (50, 3))
+    uv, z = g.project_pinhole(X, K)
+    np.testing.assert_array_equal(z, X[:, 2])
+    h = (K @ X.T).T                                                # the homogeneous projection
+    np.testing.assert_allclose(uv, h[:, :2] / h[:, 2:], rtol=1e-12)
+    uv0, _ = g.project_pinhole(np.array([[1.0, 1.0, 0.0]]), K)     # on the camera plane: not finite
+    assert not np.isfinite(uv0).any()
+    with pytest.raises(ValueError):
+        g.project_pinhole(np.zeros((3, 2)), K)

@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from mmn import dataset as D
+from mmn import evaluation as E
 from mmn import network
 from mmn import retrieval as R
 from mmn.errors import ConfigError, MMNWarning
@@ -172,13 +173,13 @@ def test_embed_test_data_and_its_cache(info, tmp_path):
 
 
 def test_compare_dimensions_table(info):
-    rows = R.compare_dimensions({16: untrained_model(16), 32: untrained_model(32)}, info.root,
+    rows = E.compare_dimensions({16: untrained_model(16), 32: untrained_model(32)}, info.root,
                                 frame_stride=10, protocols=("honest", "paper"), show_progress=False)
     assert sorted(rows) == [16, 32]
     frames = {rows[d]["protocols"]["honest"]["frames"] for d in rows}
     assert len(frames) == 1 and frames.pop() > 0          # the same frames for every D
-    table = R.format_dimension_table(rows)
+    table = E.format_dimension_table(rows)
     assert table.count("\n| ") == 2 and "| 16 |" in table and "| 32 |" in table
-    assert "recall@5" in R.format_dimension_table(rows, protocol="paper")
+    assert "recall@5" in E.format_dimension_table(rows, protocol="paper")
     with pytest.raises(ConfigError):
-        R.compare_dimensions({64: untrained_model(32)}, info.root, frame_stride=50)
+        E.compare_dimensions({64: untrained_model(32)}, info.root, frame_stride=50)

@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from mmn import network, train as T
+from mmn import checkpoint as C
 from mmn.errors import CheckpointError, ConfigError, MissingFileError
 from mmn.network import PRESETS, MatchNet
 
@@ -130,7 +131,7 @@ def test_run_folder_and_checkpoint_round_trip(base_run):
     assert raw["model_config"]["preset"] == "tiny"
     assert raw["metrics"]["last"]["recall@5"] == epochs[-1]["val"]["recall@5"]
 
-    model, ckpt = T.load_checkpoint(run / "last.pt")
+    model, ckpt = C.load_checkpoint(run / "last.pt")
     assert isinstance(model, MatchNet) and not model.training
     for k, v in base_run.model.state_dict().items():
         assert torch.equal(v.cpu(), model.state_dict()[k]), k
@@ -142,31 +143,31 @@ def test_loading_into_another_architecture_raises(base_run, tmp_path):
     last = base_run.run_dir / "last.pt"
     other_d = MatchNet(PRESETS["tiny"].replace(descriptor_dim=128))
     with pytest.raises(CheckpointError, match="descriptor_dim"):
-        T.load_model_state(other_d, last)
+        C.load_model_state(other_d, last)
     with pytest.raises(CheckpointError, match="point_width"):
-        T.load_model_state(MatchNet(PRESETS["cpu"]), last)
+        C.load_model_state(MatchNet(PRESETS["cpu"]), last)
     # same declared config but tampered weights: strict loading names the mismatch
-    ckpt = T.read_checkpoint(last)
+    ckpt = C.read_checkpoint(last)
     ckpt["model_state"]["image_branch.fc2.weight"] = torch.zeros(3, 3)
     with pytest.raises(CheckpointError, match="fc2"):
-        T.load_model_state(MatchNet(PRESETS["tiny"]), ckpt)
+        C.load_model_state(MatchNet(PRESETS["tiny"]), ckpt)
     with pytest.raises(MissingFileError):
-        T.load_checkpoint(tmp_path / "none.pt")
+        C.load_checkpoint(tmp_path / "none.pt")
     (tmp_path / "junk.pt").write_bytes(b"\x00" * 100)
     with pytest.raises(CheckpointError):
-        T.load_checkpoint(tmp_path / "junk.pt")
+        C.load_checkpoint(tmp_path / "junk.pt")
     torch.save({"format": "something-else"}, tmp_path / "foreign.pt")
     with pytest.raises(CheckpointError, match="format"):
-        T.load_checkpoint(tmp_path / "foreign.pt")
+        C.load_checkpoint(tmp_path / "foreign.pt")
 
 
 def test_export_is_small_and_loads(base_run, tmp_path):
-    dst = T.export_checkpoint(base_run.run_dir / "best.pt", tmp_path / "shipped.pt", extra_metrics={"test": {"recall@5": 0.5}})
+    dst = C.export_checkpoint(base_run.run_dir / "best.pt", tmp_path / "shipped.pt", extra_metrics={"test": {"recall@5": 0.5}})
     assert dst.stat().st_size < 0.6 * (base_run.run_dir / "best.pt").stat().st_size
     raw = torch.load(dst, weights_only=True)
     assert "optimizer_state" not in raw and raw["metrics"]["test"]["recall@5"] == 0.5
-    model, _ = T.load_checkpoint(dst)
-    best, _ = T.load_checkpoint(base_run.run_dir / "best.pt")
+    model, _ = C.load_checkpoint(dst)
+    best, _ = C.load_checkpoint(base_run.run_dir / "best.pt")
     vols = _val().volumes(np.arange(6))
     np.testing.assert_allclose(model.embed_volumes(vols), best.embed_volumes(vols), atol=5e-3)
 
@@ -236,23 +237,23 @@ def test_resume_is_bitwise_equal_to_an_uninterrupted_run(base_run, tmp_path):
     with pytest.raises(ConfigError, match="lr"):          # resuming with another configuration
         _run(out, resume=True, lr=0.5)
     idle = _run(out, resume=True, max_steps=3)            # already there: nothing to do, nothing changes
-    assert idle.steps["step"] == [1, 2, 3] and T.read_checkpoint(out / "last.pt")["epoch_batch"] == 3
+    assert idle.steps["step"] == [1, 2, 3] and C.read_checkpoint(out / "last.pt")["epoch_batch"] == 3
     second = _run(out, resume=True, max_steps=6)          # through the epoch boundary, stops in epoch 2
     third = _run(out, resume=True)                        # to the end
     assert third.steps["loss"] == base_run.steps["loss"]
     assert [e["val"] for e in third.epochs] == [e["val"] for e in base_run.epochs]
     assert [e["train_loss"] for e in third.epochs] == [e["train_loss"] for e in base_run.epochs]
-    assert T.parameter_hash(third.model) == T.parameter_hash(base_run.model)
+    assert C.parameter_hash(third.model) == C.parameter_hash(base_run.model)
     for k, v in base_run.model.state_dict().items():      # buffers too (batch-norm statistics)
         assert torch.equal(v, third.model.state_dict()[k]), k
     steps_logged = [json.loads(l)["step"] for l in (out / "log.jsonl").read_text().splitlines()
                     if json.loads(l)["kind"] == "step"]
     assert steps_logged == list(range(1, 9))
-    ckpt = T.read_checkpoint(out / "last.pt")
+    ckpt = C.read_checkpoint(out / "last.pt")
     assert len(ckpt["commands"]) == 3 and second.steps["step"][-1] == 6   # the idle resume wrote nothing
     # nothing left to do: resuming a finished run changes nothing
     fourth = _run(out, resume=True)
-    assert T.parameter_hash(fourth.model) == T.parameter_hash(base_run.model)
+    assert C.parameter_hash(fourth.model) == C.parameter_hash(base_run.model)
 
 
 def test_epoch_size_draws_a_fresh_subset_each_epoch(base_run, tmp_path):
@@ -280,11 +281,11 @@ def test_overwrite_starts_afresh(base_run, tmp_path):
 
 def test_hard_negatives_and_cli(tmp_path, capsys):
     out = tmp_path / "cli"
-    rc = T.main(["--data", "synthetic:24", "--preset", "tiny", "--out", str(out), "--batch-size", "8",
+    rc = T.main(["--data", "synthetic:24", "--model-preset", "tiny", "--out", str(out), "--batch-size", "8",
                  "--max-steps", "2", "--hard-negatives", "--val-every", "0", "--no-progress"])
     assert rc == 0
     assert "done: 2 steps" in capsys.readouterr().out
-    ckpt = T.read_checkpoint(out / "last.pt")
+    ckpt = C.read_checkpoint(out / "last.pt")
     assert ckpt["train_config"]["hard_negatives"] and "--hard-negatives" in ckpt["command"]
     assert all(math.isfinite(x) for x in ckpt["history"]["steps"][:, 2].tolist())
     assert (out / "loss_curve.png").stat().st_size > 1000
@@ -292,7 +293,7 @@ def test_hard_negatives_and_cli(tmp_path, capsys):
         T.main(["--data", str(tmp_path / "no-dataset"), "--out", str(tmp_path / "x"), "--no-progress"])
     rc = T.main(["--data", "synthetic:24", "--preset", "tiny", "--out", str(tmp_path / "all"), "--batch-size", "8",
                  "--max-steps", "2", "--all-negatives", "--val-every", "0", "--no-progress"])
-    assert rc == 0 and T.read_checkpoint(tmp_path / "all" / "last.pt")["train_config"]["all_negatives"]
+    assert rc == 0 and C.read_checkpoint(tmp_path / "all" / "last.pt")["train_config"]["all_negatives"]
     with pytest.raises(ConfigError):
         T.main(["--data", "synthetic:24", "--preset", "tiny", "--out", str(tmp_path / "both"), "--max-steps", "1",
                 "--all-negatives", "--hard-negatives", "--no-progress"])
@@ -315,7 +316,7 @@ def test_vgg_weights_are_used_and_recorded(tmp_path):
                       dataset=_data(8, num_points=32), val_set=False)
     finally:
         network.PRESETS["paper"] = old
-    model, ckpt = T.load_checkpoint(tmp_path / "vgg" / "last.pt")
+    model, ckpt = C.load_checkpoint(tmp_path / "vgg" / "last.pt")
     assert ckpt["model_config"]["input_norm"] == "torchvision" == model.image_branch.input_norm
     assert ckpt["model_config"]["image_weights"] == "vgg16.pth"
     # one Adam step at 6e-5 moves the loaded conv weights by at most ~lr per weight
@@ -351,12 +352,12 @@ def test_two_process_data_parallel_replicas_stay_identical(tmp_path):
     rep = json.loads((out / "replicas.json").read_text())
     assert rep["world_size"] == 2 and rep["step"] == 4
     assert len(rep["parameter_sha256"]) == 2 and rep["identical"]
-    model, ckpt = T.load_checkpoint(out / "last.pt")
-    assert T.parameter_hash(model) == rep["parameter_sha256"][0]
+    model, ckpt = C.load_checkpoint(out / "last.pt")
+    assert C.parameter_hash(model) == rep["parameter_sha256"][0]
     assert ckpt["world_size"] == 2
     torch.manual_seed(T.derive_seed(0, "init"))
     init = MatchNet(PRESETS["tiny"])
-    assert T.parameter_hash(init) != rep["parameter_sha256"][0]      # the replicas did train
+    assert C.parameter_hash(init) != rep["parameter_sha256"][0]      # the replicas did train
     # 4 steps x 2 ranks x 4 triplets: the log holds rank 0's steps only
     steps = [json.loads(l) for l in (out / "log.jsonl").read_text().splitlines()]
     assert [s["step"] for s in steps if s["kind"] == "step"] == [1, 2, 3, 4]
@@ -480,17 +481,17 @@ def test_nearest_neighbours_mark_the_ground_truth_pair():
 
 
 def test_checkpoint_report(base_run, tmp_path):
-    assert "no shipped checkpoint" in T.checkpoint_report(None)
-    assert "no checkpoint at" in T.checkpoint_report(tmp_path / "absent.pt")
-    report = T.checkpoint_report(base_run.run_dir / "best.pt")
-    best = T.read_checkpoint(base_run.run_dir / "best.pt")["metrics"]["best"]
+    assert "no shipped checkpoint" in C.checkpoint_report(None)
+    assert "no checkpoint at" in C.checkpoint_report(tmp_path / "absent.pt")
+    report = C.checkpoint_report(base_run.run_dir / "best.pt")
+    best = C.read_checkpoint(base_run.run_dir / "best.pt")["metrics"]["best"]
     assert "preset tiny" in report and "python -m mmn train" in report
     assert f"best: recall@1 {best['recall@1']:.3f} (chance {best['chance@1']:.3f})" in report
     assert f"recall@5 {best['recall@5']:.3f} (chance {best['chance@5']:.3f})" in report
-    dst = T.export_checkpoint(base_run.run_dir / "best.pt", tmp_path / "shipped.pt",
+    dst = C.export_checkpoint(base_run.run_dir / "best.pt", tmp_path / "shipped.pt",
                               extra_metrics={"test": {"recall@1": 0.25, "recall@5": 0.5, "chance@1": 0.01,
                                                       "chance@5": 0.05}})
-    assert "test: recall@1 0.250 (chance 0.010), recall@5 0.500 (chance 0.050)" in T.checkpoint_report(dst)
+    assert "test: recall@1 0.250 (chance 0.010), recall@5 0.500 (chance 0.050)" in C.checkpoint_report(dst)
 
 
 def test_loss_curve_png_leaves_pyplot_alone(base_run, tmp_path):
@@ -512,7 +513,7 @@ def test_checkpoints_refuse_pickled_objects(base_run, tmp_path):
     ckpt["metrics"] = _Unpicklable()
     torch.save(ckpt, tmp_path / "evil.pt")
     with pytest.raises(CheckpointError, match="weights-only"):
-        T.load_checkpoint(tmp_path / "evil.pt")
+        C.load_checkpoint(tmp_path / "evil.pt")
 
 
 class _Unpicklable:
@@ -522,7 +523,7 @@ class _Unpicklable:
 def test_augmentation_is_applied_in_training(base_run, tmp_path):
     plain = _run(tmp_path / "plain", max_steps=3, augment=False, val_set=False)
     assert plain.steps["loss"] != base_run.steps["loss"][:3]
-    assert "--no-augment" in T.read_checkpoint(tmp_path / "plain" / "last.pt")["command"]
+    assert "--no-augment" in C.read_checkpoint(tmp_path / "plain" / "last.pt")["command"]
 
 
 def test_paper_preset_trains_with_adam_at_the_papers_rate():

@@ -1,0 +1,376 @@
+"""The evaluation driver (notebook 06, ``python -m mmn evaluate``): every protocol and estimator on
+the same query images of a dataset's test traversal.
+
+:func:`evaluate` embeds each submap's volumes and each query's patches once (optionally cached),
+localises every evaluated query image under every protocol (:mod:`mmn.localize`) and returns an
+:class:`Evaluation`: the frame records, the recall of the same frames, a per-traversal Table I
+(:meth:`Evaluation.table`), Fig. 8 curves and the demo's ``results.json``
+(:meth:`Evaluation.results`); :func:`write_outputs` writes them. :func:`count_test_frames` and
+:func:`choose_stride` pick every n-th query image; :func:`compare_dimensions` is the paper's
+Table II (one checkpoint per descriptor dimension on the same frames).
+
+Example:
+    >>> from mmn.checkpoint import load_checkpoint, default_checkpoint
+    >>> from mmn.evaluation import evaluate
+    >>> model, _ = load_checkpoint(default_checkpoint())                 # doctest: +SKIP
+    >>> ev = evaluate(dataset_root, model, estimators=("vote",))         # doctest: +SKIP
+    >>> print(ev.table("vote"))                                          # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from .checkpoint import load_checkpoint, resolve_checkpoint
+from .dataset import DatasetInfo
+from .errors import ConfigError
+from .inputs import limit_threads, resolve_dataset
+from .localize import (ALL_PROTOCOLS, build_sift_map, estimator_config, format_table, FrameRecord,
+                       get_settings, group_records, LocalizationSettings, localize_test_query,
+                       plot_success_curves, PRIOR_ESTIMATORS, rig_camera_height, SETTINGS,
+                       SiftMapConfig, submap_ground, summarize, VoteContext)
+from .pose_voting import checkpoint_likelihood, MatchLikelihood
+from .retrieval import (embed_test_data, evaluation_submaps, frames_per_submap, plot_recall_curves,
+                        recall_curve)
+from .utils import atomic_path, json_default, progress, run_stage, write_json_atomic, write_text_atomic
+from .world import World
+
+
+@dataclass
+class Evaluation:
+    """Every frame record of one evaluation run (all protocols and estimators on the same frames),
+    the retrieval recall of the same frames, and what was run (``info``)."""
+
+    records: list
+    recall: dict
+    info: dict
+
+    def select(self, protocol: str | None = None, estimator: str | None = None) -> list:
+        return [r for r in self.records if (protocol is None or r.protocol == protocol)
+                and (estimator is None or r.estimator == estimator)]
+
+    @property
+    def estimators(self) -> list[str]:
+        return list(self.info["estimators"])
+
+    @property
+    def protocols(self) -> list[str]:
+        return list(self.info["protocols"])
+
+    def summary(self, protocol: str, estimator: str | None = None) -> dict:
+        return summarize(self.select(protocol, estimator or self.estimators[0]))
+
+    def summaries(self, estimator: str | None = None) -> dict[str, dict]:
+        """``{protocol: summary}`` for one estimator (default: the first)."""
+        return {p: self.summary(p, estimator) for p in self.protocols}
+
+    def table(self, estimator: str | None = None, markdown: bool = True, by_traversal: bool = True) -> str:
+        """A Table I-style table: one row per (traversal, protocol), then the totals."""
+        est = estimator or self.estimators[0]
+        rows = {}
+        recs = self.select(estimator=est)
+        trav = sorted({r.frame.get("traversal") for r in recs})
+        if by_traversal and len(trav) > 1:
+            for (t, p), g in group_records(recs, ("traversal", "protocol")).items():
+                rows[(t, PROTOCOL_SHORT.get(p, p))] = summarize(g)
+        for p in self.protocols:
+            rows[("all" if len(trav) > 1 else (trav[0] if trav else "-"), PROTOCOL_SHORT.get(p, p))] = \
+                self.summary(p, est)
+        return format_table(rows, markdown=markdown)
+
+    def plot_curves(self, estimator: str | None = None, **kwargs):
+        est = estimator or self.estimators[0]
+        return plot_success_curves({PROTOCOL_SHORT.get(p, p): self.select(p, est) for p in self.protocols},
+                                   title=kwargs.pop("title", f"{est}: ratio of localised frames"), **kwargs)
+
+    def results(self, estimator: str | None = None) -> dict:
+        """The demo's ``results.json`` content: ``{"protocols": {protocol: summary}, ...}``."""
+        est = estimator or self.estimators[0]
+        out = {"protocols": self.summaries(est), "estimator": est,
+               "by_estimator": {e: self.summaries(e) for e in self.estimators},
+               "recall": self.recall, "info": self.info}
+        return _finite(json.loads(json.dumps(out, default=lambda o: json_default(o, strict=False))))
+
+    def records_json(self) -> list[dict]:
+        return [r.to_dict() for r in self.records]
+
+
+PROTOCOL_SHORT = {"honest": "honest", "paper": "paper (oracle-filtered)", "oracle": "oracle (GT pairs)",
+                  "random": "random descriptors", "sift_map": "SIFT map"}
+
+
+def _finite(o):
+    """NaN and infinities -> None, recursively (strict JSON)."""
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: _finite(v) for k, v in o.items()}
+    if isinstance(o, list):
+        return [_finite(v) for v in o]
+    return o
+
+
+def evaluate(dataset_root, model, *, traversal: str | None = None,
+             protocols: Sequence[str] = ALL_PROTOCOLS, estimators: Sequence[str] = ("magsac",),
+             settings: str | LocalizationSettings | Mapping | None = None, k: int | None = None,
+             frame_stride: int = 1, seed: int = 0, cache_dir=None, sift_map: SiftMapConfig | None = None,
+             show_progress: bool | None = None, on_frame=None, likelihood=None,
+             gravity_noise_deg: float = 0.0) -> Evaluation:
+    """Localise every evaluated query image of the test data under every protocol and estimator.
+
+    ``dataset_root``: a built dataset (:func:`mmn.dataset.ensure_dataset`); ``model``: a loaded
+    MatchNet (:func:`mmn.checkpoint.load_checkpoint`). ``traversal`` None evaluates the world's held-out
+    traversal (see :func:`mmn.retrieval.evaluation_submaps`); ``frame_stride`` every n-th query image
+    of each submap (1: all; the choice is recorded in ``info``). Per submap the volumes are embedded
+    once (``cache_dir`` keeps descriptors on disk), each query's patches once; the same top-K serves
+    honest, paper and the recall; ``random`` draws random descriptors per frame; ``sift_map`` builds
+    the SIFT map of the submap (:func:`build_sift_map`). Errors are measured against the query's
+    INS pose in the submap frame (the paper's reference; the submap is built from the same INS).
+
+    Degenerate frames never raise: an image without keypoints or a submap without volumes gives
+    recorded failures (``too_few_correspondences``) for every protocol. ``on_frame(records)`` is
+    called after each frame (for live displays).
+
+    The ``vote`` estimator (:mod:`mmn.pose_voting`) also reads each submap's ground from the world's
+    maps and the rig's camera height from the mapping traversals' maps; ``likelihood`` (a
+    :class:`mmn.pose_voting.MatchLikelihood` or its JSON file, e.g. the checkpoint's
+    :func:`mmn.pose_voting.checkpoint_likelihood`) verifies its honest and random poses with every
+    descriptor rank (None: by inlier count); ``gravity_noise_deg`` simulates an IMU's tilt error
+    (:class:`VoteContext`).
+    """
+    import time as _time
+
+    cfg = get_settings(settings, k=k)
+    protocols = tuple(protocols)
+    for p in protocols:
+        if p not in ALL_PROTOCOLS:
+            raise ConfigError(f"unknown protocol {p!r}; choose from {ALL_PROTOCOLS}")
+    estimators = tuple(estimators)
+    for e in estimators:
+        estimator_config(e)
+    info_ds = DatasetInfo(dataset_root)
+    units = evaluation_submaps(dataset_root, traversal)
+    world = World(info_ds.world_path) if "sift_map" in protocols else None
+    use_vote = any(e in PRIOR_ESTIMATORS for e in estimators)
+    vote_info = None
+    if likelihood is not None and not hasattr(likelihood, "log_lr"):
+
+        likelihood = MatchLikelihood.load(likelihood)
+    if use_vote:
+        test_run = info_ds.meta["world"].get("test_run")
+        mapping_runs = [r for r in info_ds.meta["world"]["runs"] if r not in {u[0] for u in units}] or \
+            [r for r in info_ds.meta["world"]["runs"] if r != test_run]
+        camera_height = rig_camera_height(info_ds.world_path, mapping_runs)
+        vote_info = {"camera_height_m": camera_height, "camera_height_from": mapping_runs[:1],
+                     "gravity": "the query's INS roll and pitch (no heading, no position)",
+                     "verification": ("match likelihood of every descriptor rank (honest, random); inlier "
+                                      "count (paper, oracle, sift_map)") if likelihood is not None
+                     else "inlier count among the candidates (no match likelihood given)",
+                     "likelihood": None if likelihood is None else likelihood.source,
+                     "gravity_noise_deg": float(gravity_noise_deg)}
+    t_start = _time.perf_counter()
+    records: list[FrameRecord] = []
+    done_submaps = []
+    timing = {"embed_s": 0.0, "sift_map_s": 0.0, "pnp_s": 0.0}
+    frames_total = 0
+    quiet = True if show_progress is False else None
+    bar = progress(total=sum(len(range(0, n, int(frame_stride)))
+                             for n in frames_per_submap(dataset_root, units)),
+                   desc="localising query images", unit="image", disable=quiet)
+    t_embed = _time.perf_counter()
+    for sd in embed_test_data(model, dataset_root, submaps=units, frame_stride=frame_stride,
+                              cache_dir=cache_dir, seed=seed, show_progress=False):
+        timing["embed_s"] += _time.perf_counter() - t_embed
+        done_submaps.append(sd)
+        frames_total += sd.frames_total
+        smap = None
+        if "sift_map" in protocols:
+            t0 = _time.perf_counter()
+            smap = build_sift_map(world, sd.run, sd.submap, sd.points3d, sd.queries[0].image_size,
+                                  sd.queries[0].points3d_true, config=sift_map)
+            timing["sift_map_s"] += _time.perf_counter() - t0
+        vote = (VoteContext(submap_ground(info_ds.world_path, sd.run, sd.submap), camera_height, likelihood,
+                            gravity_noise_deg) if use_vote else None)
+        for q, pd in zip(sd.queries, sd.patch_desc):
+            frame_recs = localize_test_query(q, pd, sd.volume_desc, protocols=protocols,
+                                             estimators=estimators, settings=cfg, seed=seed,
+                                             sift_map=smap, vote=vote)
+            timing["pnp_s"] += sum(r.time_s for r in frame_recs)
+            records.extend(frame_recs)
+            bar.update(1)
+            if on_frame is not None:
+                on_frame(frame_recs)
+        t_embed = _time.perf_counter()
+    bar.close()
+    recall = recall_curve(done_submaps)
+    evaluated = sum(len(sd.queries) for sd in done_submaps)
+    info = {"dataset": str(info_ds.root), "world": str(info_ds.world_path),
+            "traversal": traversal or info_ds.meta["world"].get("test_run"),
+            "submaps": [[sd.run, sd.submap] for sd in done_submaps],
+            "frames_total": frames_total, "frames_evaluated": evaluated, "frame_stride": int(frame_stride),
+            "protocols": list(protocols), "estimators": list(estimators), "settings": cfg.to_dict(),
+            "reference_pose": "INS pose of the query in the submap frame (as the paper)",
+            "sift_map": asdict(sift_map or SiftMapConfig()) if "sift_map" in protocols else None,
+            "vote": vote_info,
+            "model": {"descriptor_dim": int(model.config.descriptor_dim), "preset": model.config.preset},
+            "seed": int(seed), "time_s": _time.perf_counter() - t_start, "timing_s": timing}
+    return Evaluation(records=records, recall=recall, info=info)
+
+
+def build_parser(prog: str | None = None):
+
+    ap = argparse.ArgumentParser(
+        prog=prog, description="Top-K recall and camera localisation on the held-out test data "
+        "(honest and paper protocols, oracle / random / SIFT-map baselines).")
+    ap.add_argument("path", nargs="?", default=None, help="a dataset folder or a world folder")
+    ap.add_argument("--preset", default=None, help="world preset instead of a folder (tiny, small, full)")
+    ap.add_argument("--seed", type=int, default=0, help="world seed (with --preset)")
+    ap.add_argument("--checkpoint", default=None, help="MatchNet checkpoint (default: the shipped one)")
+    ap.add_argument("--k", type=int, default=None, help="top-K candidates per patch (default 5)")
+    ap.add_argument("--estimator", default="magsac",
+                    help="comma-separated: magsac, epnp, vote (gravity-aware pose voting; default magsac)")
+    ap.add_argument("--likelihood", default=None,
+                    help="vote's match likelihood file (default: the one beside the checkpoint, if any)")
+    ap.add_argument("--gravity-noise-deg", type=float, default=0.0,
+                    help="vote: tilt each query's up direction by this angle (an IMU's error; default 0)")
+    ap.add_argument("--protocols", default=",".join(ALL_PROTOCOLS),
+                    help=f"comma-separated subset of {','.join(ALL_PROTOCOLS)} (default all)")
+    ap.add_argument("--settings", default=None, help=f"named localisation settings: {', '.join(SETTINGS)}")
+    ap.add_argument("--traversal", default=None,
+                    help="test traversal: default the held-out one; 'all', 'mapping' or a run name")
+    ap.add_argument("--frame-stride", type=int, default=1, help="evaluate every n-th query image (default 1)")
+    ap.add_argument("--out", default=None, help="output folder (default runs/evaluate-<dataset name>)")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return ap
+
+
+def main(argv=None, prog: str | None = None) -> int:
+    """``python -m mmn evaluate``: writes results.json (+ records, table, figures) into --out."""
+    from pathlib import Path
+
+    args = build_parser(prog).parse_args(argv)
+    if args.no_progress:
+        os.environ["MMN_PROGRESS"] = "0"
+    protocols = tuple(p.strip() for p in args.protocols.split(",") if p.strip())
+    estimators = tuple(e.strip() for e in args.estimator.split(",") if e.strip())
+    info = resolve_dataset(args.path, args.preset, args.seed)
+    ckpt = resolve_checkpoint(args.checkpoint)
+    model, _ = load_checkpoint(ckpt)
+    limit_threads()
+    likelihood = args.likelihood
+    if likelihood is None and any(e in PRIOR_ESTIMATORS for e in estimators):
+
+        likelihood = checkpoint_likelihood(ckpt, model)
+    out = Path(args.out) if args.out else Path("runs") / f"evaluate-{info.world_path.name}"
+    ev = evaluate(info.root, model, traversal=args.traversal, protocols=protocols, estimators=estimators,
+                  settings=args.settings, k=args.k, frame_stride=args.frame_stride,
+                  cache_dir=out / "descriptors", show_progress=False if args.no_progress else None,
+                  likelihood=likelihood, gravity_noise_deg=args.gravity_noise_deg)
+    write_outputs(ev, out)
+    for e in ev.estimators:
+        print(f"\n{e}, top-{ev.info['settings']['k']}, {ev.info['frames_evaluated']} of "
+              f"{ev.info['frames_total']} frames:\n")
+        print(ev.table(e, markdown=False))
+    print(f"\nwrote {out / 'results.json'}")
+    return 0
+
+
+def count_test_frames(dataset_root, traversal: str | None = None) -> int:
+    """Query images of the evaluated test submaps (without loading them)."""
+    return int(sum(frames_per_test_submap(dataset_root, traversal)))
+
+
+def choose_stride(total_frames: int, max_frames: int | None) -> int:
+    """The smallest stride that evaluates at most ``max_frames`` of ``total_frames`` (None: 1)."""
+    if max_frames is None or total_frames <= max_frames:
+        return 1
+    if max_frames < 1:
+        raise ConfigError(f"max_frames must be >= 1, got {max_frames}")
+    return int(math.ceil(total_frames / max_frames))
+
+
+def write_outputs(ev, out: Path, estimator: str | None = None) -> dict:
+    """results.json, records.json, table.md and the figures, each written atomically."""
+    import matplotlib
+
+    if "matplotlib.pyplot" not in sys.modules:  # a script: no display; Jupyter keeps its backend
+        matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    results = ev.results(estimator)
+    write_json_atomic(out / "records.json", ev.records_json())
+    tables = "\n".join(f"## {e}\n\n{ev.table(e)}" for e in ev.estimators)
+    write_text_atomic(out / "table.md", tables)
+    fig = ev.plot_curves(estimator)
+    with atomic_path(out / "success_curves.png") as tmp:
+        fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    fig = plot_recall_curves({"MatchNet": ev.recall}, title="top-K recall (held-out traversal)")
+    with atomic_path(out / "recall.png") as tmp:
+        fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    results["files"] = {k: str(out / k) for k in ("records.json", "table.md", "success_curves.png",
+                                                  "recall.png")}
+    write_json_atomic(out / "results.json", results)   # last: marks the run complete
+    return results
+
+
+def frames_per_test_submap(dataset_root, traversal: str | None = None) -> list[int]:
+    """Query images per evaluated test submap (without loading them)."""
+
+    return frames_per_submap(dataset_root, evaluation_submaps(dataset_root, traversal))
+
+
+def compare_dimensions(checkpoints: Mapping[int, Any], dataset_root, *, traversal: str | None = None,
+                       frame_stride: int = 1, k: int = 5, estimator: str = "magsac",
+                       protocols: Sequence[str] = ("honest", "paper"), cache_dir=None,
+                       show_progress: bool | None = None) -> dict[int, dict]:
+    """The paper's Table II: for each descriptor dimension D, a checkpoint (path or loaded model)
+    evaluated on the same test frames: recall@1/5/10 and, per protocol, the localisation summary
+    (:func:`mmn.localize.summarize`). Returns ``{D: {"recall": recall_curve(...),
+    "protocols": {protocol: summary}, "checkpoint": str}}``; :func:`format_dimension_table`
+    prints it. Training the checkpoints is not this function's job.
+    """
+
+    rows = {}
+    for D, ckpt in sorted(checkpoints.items()):
+        model = ckpt if hasattr(ckpt, "embed_patches") else load_checkpoint(ckpt)[0]
+        if int(model.config.descriptor_dim) != int(D):
+            raise ConfigError(f"checkpoint for D={D} has descriptor_dim {model.config.descriptor_dim}")
+        ev = evaluate(dataset_root, model, traversal=traversal, frame_stride=frame_stride,
+                      k=k, estimators=(estimator,), protocols=tuple(protocols),
+                      cache_dir=cache_dir, show_progress=show_progress)
+        rows[int(D)] = {"recall": ev.recall, "checkpoint": str(ckpt) if not hasattr(ckpt, "embed_patches")
+                        else "(model)", "protocols": {p: ev.summary(p, estimator) for p in protocols}}
+    return rows
+
+
+def format_dimension_table(rows: Mapping[int, dict], protocol: str = "honest") -> str:
+    """Markdown table like the paper's Table II for one protocol, recall beside it."""
+    lines = [f"| D | Test frames | Success frames | Success | Avg inliers | Avg T err (m) | "
+             f"Avg R err (deg) | recall@1 | recall@5 | recall@10 |",
+             "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    f = lambda v, fmt: "–" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, fmt)  # noqa: E731
+    for D, row in rows.items():
+        s = row["protocols"][protocol]
+        rec = dict(zip(row["recall"]["ks"], row["recall"]["recall"]))
+        lines.append(f"| {D} | {s['frames']} | {s['successes']} | "
+                     f"{f(None if s['success_rate'] is None else 100 * s['success_rate'], '.1f')} % | "
+                     f"{f(s['mean_inliers_success'], '.1f')} | {f(s['mean_t_m_success'], '.2f')} | "
+                     f"{f(s['mean_r_deg_success'], '.2f')} | {f(rec.get(1), '.3f')} | "
+                     f"{f(rec.get(5), '.3f')} | {f(rec.get(10), '.3f')} |")
+    return "\n".join(lines) + f"\n\nprotocol: {protocol}; averages over successes at (10 m, 45 deg).\n"
+
+
+if __name__ == "__main__":
+    raise SystemExit(run_stage(main, "evaluate"))
