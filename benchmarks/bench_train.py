@@ -38,7 +38,8 @@ import numpy as np
 import torch
 
 from mmn import network
-from mmn.train import TRAIN_PRESETS, SyntheticTriplets, TrainConfig, train
+from mmn.synthetic_triplets import SyntheticTriplets
+from mmn.train import TRAIN_PRESETS, TrainConfig, train
 from mmn.utils import data_root
 
 

@@ -10,7 +10,7 @@ layer         modules
 foundations   errors, utils, geometry, classes, pointcloud
 data          robotcar, scene, world, world_comparison, lidar_map
 mining        keypoints, mining, dataset
-model         network, checkpoint, inputs
+model         network, checkpoint, inputs, synthetic_triplets
 cores         retrieval, pose_voting, localize
 drivers       train, evaluation, calibration, failures, exercises
 top           demo, cli
@@ -27,7 +27,8 @@ What each holds, and its notebook:
 * ``keypoints`` ISS and SIFT (02); ``mining`` 2D-3D correspondence mining (03); ``dataset`` the
   patch dataset (03).
 * ``network`` the VGG + PointNet triplet network and its loss (04); ``checkpoint`` the checkpoint
-  format, the shipped default; ``inputs`` a world, dataset or checkpoint from a path or a preset.
+  format, the shipped default; ``inputs`` a world, dataset or checkpoint from a path or a preset;
+  ``synthetic_triplets`` learnable triplet data with a known answer (tests, benchmarks).
 * ``retrieval`` descriptors and top-K recall (05); ``pose_voting`` gravity-aware pose voting (06);
   ``localize`` PnP + RANSAC, the protocols, pose errors, the SIFT-map baseline (06).
 * ``train`` training (04); ``evaluation`` the evaluation loop, results and the D study (05, 06);

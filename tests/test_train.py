@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from mmn import network, train as T
-from mmn import checkpoint as C
+from mmn import checkpoint as C, synthetic_triplets as ST
 from mmn.errors import CheckpointError, ConfigError, MissingFileError
 from mmn.network import PRESETS, MatchNet
 
@@ -30,11 +30,11 @@ def _one_thread():
 
 
 def _data(n=32, num_points=128, seed=0):
-    return T.SyntheticTriplets(n, num_points=num_points, seed=seed, render=32)
+    return ST.SyntheticTriplets(n, num_points=num_points, seed=seed, render=32)
 
 
 def _val(num_points=128):
-    return T.SyntheticRetrievalSet(num_groups=2, volumes_per_group=10, num_points=num_points, render=32)
+    return ST.SyntheticRetrievalSet(num_groups=2, volumes_per_group=10, num_points=num_points, render=32)
 
 
 def _config(out, **kw):
@@ -82,7 +82,7 @@ def test_synthetic_triplets_follow_the_dataset_interface():
 
 
 def test_synthetic_retrieval_set_interface():
-    val = T.SyntheticRetrievalSet(num_groups=3, volumes_per_group=5, patches_per_volume=2, num_points=32, render=32)
+    val = ST.SyntheticRetrievalSet(num_groups=3, volumes_per_group=5, patches_per_volume=2, num_points=32, render=32)
     assert len(val.groups) == 3
     g = val.groups[1]
     assert len(g["patches"]) == 10 and len(g["volumes"]) == 5
@@ -328,7 +328,7 @@ def test_vgg_weights_are_used_and_recorded(tmp_path):
 # ---------------------------------------------------------------------------------- learning signal
 def test_tiny_preset_learns_on_the_synthetic_set(tmp_path):
     """A learning signal, not a timing: recall@5 well above chance after a bounded number of steps."""
-    val = T.SyntheticRetrievalSet(num_groups=4, volumes_per_group=40, num_points=128, render=32)
+    val = ST.SyntheticRetrievalSet(num_groups=4, volumes_per_group=40, num_points=128, render=32)
     res = T.train(_config(tmp_path / "learn", batch_size=32, epochs=16, val_every=16),
                   dataset=_data(400, num_points=128), val_set=val)
     r = res.epochs[-1]["val"]
