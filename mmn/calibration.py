@@ -19,7 +19,7 @@ import numpy as np
 from .checkpoint import load_checkpoint, model_digest, resolve_checkpoint
 from .dataset import DatasetInfo
 from .errors import ConfigError
-from .inputs import limit_threads, resolve_dataset
+from .inputs import add_input_arguments, limit_threads, resolve_dataset
 from .pose_voting import likelihood_path, MatchLikelihood, rank_quantiles
 from .retrieval import embed_test_data, evaluation_submaps, pairwise_sq_distances
 from .utils import run_stage
@@ -63,10 +63,7 @@ def build_parser(prog: str | None = None):
     ap = argparse.ArgumentParser(
         prog=prog, description="Fit a checkpoint's match likelihood (the vote estimator's verification) "
         "on the validation slice: the test submaps of the mapping traversals, never the held-out one.")
-    ap.add_argument("path", nargs="?", default=None, help="a dataset folder or a world folder")
-    ap.add_argument("--preset", default=None, help="world preset instead of a folder (tiny, small, full)")
-    ap.add_argument("--seed", type=int, default=0, help="world seed (with --preset)")
-    ap.add_argument("--checkpoint", default=None, help="MatchNet checkpoint (default: the shipped one)")
+    add_input_arguments(ap)
     ap.add_argument("--frame-stride", type=int, default=3, help="every n-th query image (default 3)")
     ap.add_argument("--out", default=None, help="output file (default: beside the checkpoint)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -75,7 +72,6 @@ def build_parser(prog: str | None = None):
 
 def main(argv=None, prog: str | None = None) -> int:
     """``python -m mmn calibrate``: writes ``<checkpoint>.likelihood.json`` (or --out)."""
-
     args = build_parser(prog).parse_args(argv)
     info = resolve_dataset(args.path, args.preset, args.seed)
     ckpt = resolve_checkpoint(args.checkpoint)

@@ -33,7 +33,7 @@ import numpy as np
 from .checkpoint import load_checkpoint, resolve_checkpoint
 from .dataset import DatasetInfo
 from .errors import ConfigError
-from .inputs import limit_threads, resolve_dataset
+from .inputs import add_input_arguments, limit_threads, resolve_dataset
 from .localize import (ALL_PROTOCOLS, build_sift_map, estimator_config, format_table, FrameRecord,
                        get_settings, group_records, LocalizationSettings, localize_test_query,
                        plot_success_curves, PRIOR_ESTIMATORS, rig_camera_height, SETTINGS,
@@ -231,10 +231,7 @@ def build_parser(prog: str | None = None):
     ap = argparse.ArgumentParser(
         prog=prog, description="Top-K recall and camera localisation on the held-out test data "
         "(honest and paper protocols, oracle / random / SIFT-map baselines).")
-    ap.add_argument("path", nargs="?", default=None, help="a dataset folder or a world folder")
-    ap.add_argument("--preset", default=None, help="world preset instead of a folder (tiny, small, full)")
-    ap.add_argument("--seed", type=int, default=0, help="world seed (with --preset)")
-    ap.add_argument("--checkpoint", default=None, help="MatchNet checkpoint (default: the shipped one)")
+    add_input_arguments(ap)
     ap.add_argument("--k", type=int, default=None, help="top-K candidates per patch (default 5)")
     ap.add_argument("--estimator", default="magsac",
                     help="comma-separated: magsac, epnp, vote (gravity-aware pose voting; default magsac)")
@@ -255,8 +252,6 @@ def build_parser(prog: str | None = None):
 
 def main(argv=None, prog: str | None = None) -> int:
     """``python -m mmn evaluate``: writes results.json (+ records, table, figures) into --out."""
-    from pathlib import Path
-
     args = build_parser(prog).parse_args(argv)
     if args.no_progress:
         os.environ["MMN_PROGRESS"] = "0"

@@ -59,6 +59,16 @@ def resolve_dataset(path=None, preset: str | None = None, seed: int = 0, *,
     return D.ensure_dataset(W.ensure_world(preset, seed=seed), held_out_only=held_out_only)
 
 
+def add_input_arguments(parser) -> None:
+    """The input options of every stage that reads a dataset and a checkpoint: a positional
+    dataset or world folder, ``--preset`` and ``--seed`` instead of it, ``--checkpoint``
+    (resolve them with :func:`resolve_dataset` and :func:`mmn.checkpoint.resolve_checkpoint`)."""
+    parser.add_argument("path", nargs="?", default=None, help="a dataset folder or a world folder")
+    parser.add_argument("--preset", default=None, help="world preset instead of a folder (tiny, small, full)")
+    parser.add_argument("--seed", type=int, default=0, help="world seed (with --preset)")
+    parser.add_argument("--checkpoint", default=None, help="MatchNet checkpoint (default: the shipped one)")
+
+
 def limit_threads(max_threads: int = MAX_THREADS) -> int:
     """At most ``max_threads`` torch threads (more only oversubscribe a small machine); returns the
     number in use."""
