@@ -148,7 +148,7 @@ def real_frames(path, preset: str, seed: int, checkpoint, frames: int) -> None:
     import torch
 
     from mmn.checkpoint import load_checkpoint, resolve_checkpoint
-    from mmn.inputs import resolve_dataset
+    from mmn.dataset import resolve_dataset
     from mmn.retrieval import embed_test_data, top_k
     from mmn.world import World
 

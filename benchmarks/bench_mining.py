@@ -24,6 +24,7 @@ os.environ.setdefault("MMN_PROGRESS", "0")
 
 import numpy as np  # noqa: E402
 
+from mmn import configs  # noqa: E402
 from mmn import dataset as D  # noqa: E402
 from mmn import keypoints as K  # noqa: E402
 from mmn import lidar_map as lm  # noqa: E402
@@ -43,7 +44,7 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--world", type=Path, default=None, help="an existing world folder")
     p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--conf", default="paper", choices=sorted(mining.CONFS))
+    p.add_argument("--conf", default="paper", choices=configs.names("mining"))
     args = p.parse_args()
     world = W.World(args.world) if args.world else W.ensure_world(args.preset, args.seed)
     t = time.perf_counter()
@@ -79,7 +80,7 @@ def main() -> None:
     m = lm.load_map(world.path / "maps" / world.runs[0])
     k = min(1, len(m) - 1)
     sm = m.load_submap(k)
-    cfg = mining.get_config(args.conf)
+    cfg = configs.get("mining", args.conf)
     print(f"\nsubmap {k} of {m.run}: {len(sm.points):,} points (+{len(sm.ground_points):,} ground)")
     for row in K.voxel_study(sm.points, voxels=(None, 0.05, 0.1), base=cfg.iss):
         v = "none" if row["voxel_m"] is None else f"{row['voxel_m']:.2f} m"

@@ -19,28 +19,26 @@ import time
 
 import torch
 
-from mmn import localize as L
+from mmn import configs
 from mmn.checkpoint import load_checkpoint, resolve_checkpoint
 from mmn.evaluation import evaluate
-from mmn.inputs import resolve_dataset
+from mmn.dataset import dataset_from_args
+from mmn.inputs import add_input_arguments
 from mmn.utils import write_text_atomic
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("path", nargs="?", default=None, help="a world or dataset folder (default: --preset)")
-    ap.add_argument("--preset", default="small")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--checkpoint", default=None, help="default: the shipped checkpoint")
+    add_input_arguments(ap, default_world_preset="small")
     ap.add_argument("--frame-stride", type=int, default=1)
     ap.add_argument("--traversal", default=None, help="default: the held-out traversal")
     ap.add_argument("--estimators", default="magsac,epnp")
-    ap.add_argument("--settings", default=None, help=f"one of {', '.join(L.SETTINGS)} (default kit)")
+    ap.add_argument("--settings", default=None, help=f"one of {', '.join(configs.names('localization'))} (default kit)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", default=None, help="also write the Markdown here")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    info = resolve_dataset(args.path, args.preset, args.seed)
+    info = dataset_from_args(args)
     ckpt = resolve_checkpoint(args.checkpoint)
     model, _ = load_checkpoint(ckpt)
     t0 = time.perf_counter()

@@ -37,9 +37,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mmn import network
+from mmn import configs
 from mmn.synthetic_triplets import SyntheticTriplets
-from mmn.train import TRAIN_PRESETS, TrainConfig, train
+from mmn.train import TrainConfig, train
 from mmn.utils import data_root
 
 
@@ -53,7 +53,7 @@ def make_dataset(source: str, num_points: int, min_items: int):
 
 
 def bench(preset: str, batch_size: int, steps: int, warmup: int, workers: int, source: str = "synthetic") -> dict:
-    cfg_model = network.PRESETS[preset]
+    cfg_model = configs.get("model", preset)
     dataset = make_dataset(source, cfg_model.num_points, 4 * batch_size * (steps + warmup))
     with tempfile.TemporaryDirectory(prefix="bench_train_") as out:
         cfg = TrainConfig(data=source, preset=preset, out=out, batch_size=batch_size,
@@ -87,7 +87,7 @@ def _short(source: str) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--presets", nargs="+", default=["tiny", "cpu"], choices=sorted(TRAIN_PRESETS))
+    ap.add_argument("--presets", nargs="+", default=["tiny", "cpu"], choices=configs.names("train"))
     ap.add_argument("--paper", action="store_true", help="also benchmark the paper preset")
     ap.add_argument("--data", nargs="+", default=None,
                     help="'synthetic' and/or dataset folders (default: synthetic and the small world's "

@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np  # noqa: E402
 
-from mmn import world as W  # noqa: E402
+from mmn import configs, world as W  # noqa: E402
 
 
 def bench_generation(preset: str, seed: int, workers: int, out: Path | None, overrides: dict):
@@ -62,7 +62,7 @@ def bench_generation(preset: str, seed: int, workers: int, out: Path | None, ove
 
 def bench_frames(preset: str, seed: int, n: int, overrides: dict) -> None:
     """Time single frames and scans in this process (one open3d thread)."""
-    cfg = W.WorldConfig.preset_config(preset, **overrides)
+    cfg = configs.get("world", preset, **overrides)
     city = W._build_city(cfg, seed)
     cond = W.plan_conditions(cfg, seed)[0]
     plan = W.plan_run(city, cfg, cond, seed, 0)

@@ -7,10 +7,10 @@ its layer, only from the modules listed before it (``tests/test_layering.py`` ke
 ============  ======================================================================================
 layer         modules
 ============  ======================================================================================
-foundations   errors, utils, geometry, classes, pointcloud
-data          robotcar, scene, world, world_comparison, lidar_map
+foundations   errors, utils, configs, geometry, classes, pointcloud
+data          robotcar, scene, world, world_comparison, inputs, lidar_map
 mining        keypoints, mining, dataset
-model         network, checkpoint, inputs, synthetic_triplets
+model         network, checkpoint, synthetic_triplets
 cores         retrieval, pose_voting, localize
 drivers       train, evaluation, calibration, failures, exercises
 top           demo, cli
@@ -19,22 +19,27 @@ top           demo, cli
 What each holds, and its notebook:
 
 * ``errors`` the kit's exception types; ``utils`` atomic writes, progress bars, seeds, the data
-  root; ``geometry`` SE3, rotations, projection; ``classes`` the semantic classes;
-  ``pointcloud`` point-cloud files.
+  root; ``configs`` the one registry of named configurations and their base class; ``geometry``
+  SE3, rotations, projection; ``classes`` the semantic classes; ``pointcloud`` point-cloud files.
 * ``robotcar`` the Oxford RobotCar readers and writers (01); ``scene`` the procedural city (01);
   ``world`` the simulated RobotCar rig driving it (01); ``world_comparison`` do two worlds agree
-  within tolerances; ``lidar_map`` push-broom scans + INS -> 60 m submaps, ground removed (01).
+  within tolerances; ``inputs`` the command-line convention for inputs, a world from a folder or
+  a preset, the thread budget; ``lidar_map`` push-broom scans + INS -> 60 m submaps, ground
+  removed (01).
 * ``keypoints`` ISS and SIFT (02); ``mining`` 2D-3D correspondence mining (03); ``dataset`` the
   patch dataset (03).
 * ``network`` the VGG + PointNet triplet network and its loss (04); ``checkpoint`` the checkpoint
-  format, the shipped default; ``inputs`` a world, dataset or checkpoint from a path or a preset;
-  ``synthetic_triplets`` learnable triplet data with a known answer (tests, benchmarks).
+  format, the shipped default; ``synthetic_triplets`` learnable triplet data with a known answer
+  (tests, benchmarks).
 * ``retrieval`` descriptors and top-K recall (05); ``pose_voting`` gravity-aware pose voting (06);
   ``localize`` PnP + RANSAC, the protocols, pose errors, the SIFT-map baseline (06).
 * ``train`` training (04); ``evaluation`` the evaluation loop, results and the D study (05, 06);
   ``calibration`` the vote estimator's match likelihood (06); ``failures`` failure analysis (07);
   ``exercises`` the notebooks' exercises.
 * ``demo`` the whole pipeline on one world; ``cli`` ``python -m mmn <stage>``.
+
+Subpackages (``scene``, ``world``, ``localize``, ``failures``) are one entry of the table; their
+parts import each other without a cycle, and their ``__init__`` re-exports what other code uses.
 """
 
 __version__ = "0.1.0"

@@ -19,7 +19,7 @@ import numpy as np
 from .checkpoint import load_checkpoint, model_digest, resolve_checkpoint
 from .dataset import DatasetInfo
 from .errors import ConfigError
-from .inputs import add_input_arguments, limit_threads, resolve_dataset
+from .inputs import add_input_arguments, dataset_from_args, limit_threads
 from .pose_voting import likelihood_path, MatchLikelihood, rank_quantiles
 from .retrieval import embed_test_data, evaluation_submaps, pairwise_sq_distances
 from .utils import run_stage
@@ -73,7 +73,7 @@ def build_parser(prog: str | None = None):
 def main(argv=None, prog: str | None = None) -> int:
     """``python -m mmn calibrate``: writes ``<checkpoint>.likelihood.json`` (or --out)."""
     args = build_parser(prog).parse_args(argv)
-    info = resolve_dataset(args.path, args.preset, args.seed)
+    info = dataset_from_args(args)
     ckpt = resolve_checkpoint(args.checkpoint)
     model, _ = load_checkpoint(ckpt)
     limit_threads()

@@ -70,13 +70,14 @@ from pathlib import Path
 
 import numpy as np
 
-from . import classes, mining
+from . import classes, configs, mining
 from .errors import ConfigError, DataFormatError, MissingFileError, MMNWarning
+from .inputs import add_input_arguments, folder_of, world_from_args
 from .lidar_map import build_map, load_map
 from .robotcar import RobotCarRun
 from .utils import (atomic_path, derive_seed, progress, read_json, rng, run_stage, temporary_environ,
                     write_json_atomic, write_text_atomic)
-from .world import World
+from .world import ensure_world, World
 
 
 FORMAT = "mmn-dataset/1"
@@ -244,7 +245,7 @@ def default_output(world_dir: str | os.PathLike, conf: str = "paper", occlusion:
     """``WORLD/dataset`` for the default mining, ``WORLD/dataset-<conf>[-<occlusion>][-s3d<m>]``
     otherwise (every non-default choice of the CLI gets its own folder)."""
     name = "dataset" if conf == "paper" else f"dataset-{conf}"
-    base = mining.CONFS.get(conf, mining.MiningConfig())
+    base = configs.get("mining", conf) if conf in configs.names("mining") else mining.MiningConfig()
     if occlusion is not None and occlusion != base.occlusion:
         name += "-occlusion" if occlusion else "-no-occlusion"
     if suppression_3d_m != "default" and suppression_3d_m != base.suppression_3d_m:
@@ -258,7 +259,7 @@ def build_dataset(world_dir: str | os.PathLike, out: str | os.PathLike | None = 
                   held_out_only: bool = False, **overrides) -> BuildReport:
     """Mine every submap of a synthetic world and write the dataset (resumable; see module doc).
 
-    ``conf`` names a :data:`mmn.mining.CONFS` entry; ``overrides`` change its fields
+    ``conf`` names a mining configuration (``mmn.configs.names("mining")``); ``overrides`` change its fields
     (``occlusion=False`` ...); ``config`` replaces both. ``held_out_only`` mines only the submaps of
     the held-out traversal (``world.test_run``): what localisation with a trained checkpoint needs
     (``python -m mmn demo``), about a fifth of the work. Such a dataset is marked partial
@@ -268,7 +269,7 @@ def build_dataset(world_dir: str | os.PathLike, out: str | os.PathLike | None = 
 
     t_start = time.perf_counter()
     world = World(world_dir)
-    cfg = config or mining.get_config(conf, **overrides)
+    cfg = config or configs.get("mining", conf, **overrides)
     out = Path(out) if out is not None else default_output(world.path, conf, overrides.get("occlusion"),
                                                            overrides.get("suppression_3d_m", "default"))
     digest = cfg.digest()
@@ -549,7 +550,7 @@ def ensure_dataset(world, conf: str = "paper", out=None, workers: int = 2, held_
     world_dir = Path(getattr(world, "path", world))
     root = Path(out) if out is not None else default_output(world_dir, conf, overrides.get("occlusion"),
                                                           overrides.get("suppression_3d_m", "default"))
-    cfg = mining.get_config(conf, **overrides)
+    cfg = configs.get("mining", conf, **overrides)
     overwrite = False
     if (root / _BUILDING).exists():
         building = read_json(root / _BUILDING)
@@ -1182,16 +1183,44 @@ def plot_precision(report: dict, ax=None):
     return ax
 
 
+# ===================================================================================== inputs
+def resolve_dataset(path=None, preset: str | None = None, seed: int = 0, *,
+                    held_out_only: bool = False) -> DatasetInfo:
+    """A :class:`mmn.dataset.DatasetInfo` from a dataset folder, a world folder (its dataset is
+    built if missing) or a preset and seed (the world is generated if missing).
+
+    Raises:
+        MissingFileError: ``path`` is neither a dataset nor a world folder.
+        ConfigError: neither a folder nor a preset.
+    """
+    if path is not None:
+        p = Path(path)
+        if (p / "dataset.json").exists():
+            return DatasetInfo(p)
+        if (p / "world.json").exists():
+            return ensure_dataset(World(p), held_out_only=held_out_only)
+        raise MissingFileError("neither a dataset (dataset.json) nor a world (world.json) folder", p)
+    if preset is None:
+        raise ConfigError("give a dataset or world folder (--dataset, --world), or --world-preset (and --world-seed)")
+    return ensure_dataset(ensure_world(preset, seed=seed), held_out_only=held_out_only)
+
+
+def dataset_from_args(args, held_out_only: bool = False) -> DatasetInfo:
+    """The dataset that :func:`mmn.inputs.add_input_arguments`' options name (see :func:`resolve_dataset`)."""
+    return resolve_dataset(folder_of(args), args.world_preset, args.world_seed, held_out_only=held_out_only)
+
+
 # ========================================================================================== CLI
 def main(argv=None, prog=None) -> int:
     p = argparse.ArgumentParser(prog=prog or "python -m mmn.dataset",
                                 description="Mine 2D-3D correspondences of a synthetic world and write "
                                             "the 2D-3D patch dataset (resumable).")
-    p.add_argument("world", type=Path, help="world folder (python -m mmn world ...)")
-    p.add_argument("--conf", default="paper", choices=sorted(mining.CONFS),
-                   help="mining configuration: 'paper' (default) or 'authors-code'")
+    add_input_arguments(p, dataset=False, checkpoint=False, seed_means_world=False)
+    p.add_argument("--mining-preset", default="paper", choices=configs.names("mining"),
+                   help="named mining configuration: 'paper' (default) or 'authors-code'")
+    p.add_argument("--conf", dest="mining_preset", help=argparse.SUPPRESS)   # the name before --mining-preset
     p.add_argument("--out", type=Path, default=None,
-                   help="output folder (default WORLD/dataset, WORLD/dataset-<conf> for other confs)")
+                   help="output folder (default WORLD/dataset, WORLD/dataset-<preset> for other mining presets)")
     p.add_argument("--workers", type=int, default=2, help="processes (at most 2; default 2)")
     occ = p.add_mutually_exclusive_group()
     occ.add_argument("--no-occlusion", dest="occlusion", action="store_false", default=None,
@@ -1217,7 +1246,8 @@ def main(argv=None, prog=None) -> int:
         if a.suppression_3d < 0:
             p.error("--suppression-3d must be >= 0")
         overrides["suppression_3d_m"] = a.suppression_3d or None
-    res = build_dataset(a.world, a.out, conf=a.conf, workers=a.workers, overwrite=a.overwrite,
+    world = world_from_args(a)
+    res = build_dataset(world.path, a.out, conf=a.mining_preset, workers=a.workers, overwrite=a.overwrite,
                         show_progress=False if a.no_progress else None, held_out_only=a.held_out_only,
                         **overrides)
     print(res.table())

@@ -46,10 +46,11 @@ import os
 import time
 from pathlib import Path
 
-from . import localize as L
+from . import configs, localize as L
 from .checkpoint import load_checkpoint, resolve_checkpoint
 from .evaluation import choose_stride, count_test_frames, evaluate, frames_per_test_submap, write_outputs
-from .inputs import limit_threads, resolve_dataset, resolve_world
+from .dataset import resolve_dataset
+from .inputs import add_input_arguments, limit_threads, resolve_world
 from .pose_voting import checkpoint_likelihood, likelihood_path
 from .utils import run_stage
 
@@ -139,12 +140,8 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
                                  formatter_class=argparse.RawDescriptionHelpFormatter,
                                  epilog="Outputs: results.json, records.json, table.md, "
                                         "success_curves.png, recall.png in --out.")
-    ap.add_argument("--preset", default=DEFAULT_PRESET, help="world preset (default: small)")
-    ap.add_argument("--seed", type=int, default=0, help="world seed: another seed builds another city")
+    add_input_arguments(ap, default_world_preset=DEFAULT_PRESET)
     ap.add_argument("--out", default=None, help="output folder (default: runs/demo-<world folder name>, e.g. runs/demo-small-seed0)")
-    ap.add_argument("--world", default=None, help="use this existing world folder instead of --preset/--seed")
-    ap.add_argument("--dataset", default=None, help="use this built dataset folder (implies its world)")
-    ap.add_argument("--checkpoint", default=None, help="MatchNet checkpoint (default: the shipped one)")
     g = ap.add_mutually_exclusive_group()
     g.add_argument("--max-frames", type=int, default=DEFAULT_MAX_FRAMES,
                    help=f"evaluate at most this many query images, evenly spaced (default {DEFAULT_MAX_FRAMES})")
@@ -154,7 +151,9 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
                     help="comma-separated estimators: vote (gravity-aware pose voting), magsac, epnp "
                     f"(the paper's); the first is results.json's 'protocols' (default {','.join(DEFAULT_ESTIMATORS)})")
     ap.add_argument("--k", type=int, default=None, help="top-K candidates per patch (default: settings)")
-    ap.add_argument("--settings", default=None, help="named localisation settings (mmn.localize.SETTINGS)")
+    ap.add_argument("--localization-preset", dest="settings", default=None,
+                    choices=configs.names("localization"), help="named localisation settings (default kit)")
+    ap.add_argument("--settings", dest="settings", help=argparse.SUPPRESS)   # the name before
     ap.add_argument("--no-progress", action="store_true", help="no progress bars")
     return ap
 
@@ -163,8 +162,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     args = build_parser(prog).parse_args(argv)
     if args.no_progress:
         os.environ["MMN_PROGRESS"] = "0"
-    run_demo(preset=args.preset, seed=args.seed, out=args.out, checkpoint=args.checkpoint,
-             world_dir=args.world, dataset_dir=args.dataset,
+    run_demo(preset=args.world_preset, seed=args.world_seed, out=args.out, checkpoint=args.checkpoint,
+             world_dir=args.world or args.legacy_path, dataset_dir=args.dataset,
              max_frames=None if args.all_frames else args.max_frames,
              frame_stride=1 if args.all_frames else args.frame_stride,
              estimators=tuple(e.strip() for e in args.estimator.split(",") if e.strip()),

@@ -31,12 +31,13 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from .checkpoint import load_checkpoint, resolve_checkpoint
-from .dataset import DatasetInfo
+from . import configs
+from .dataset import dataset_from_args, DatasetInfo
 from .errors import ConfigError
-from .inputs import add_input_arguments, limit_threads, resolve_dataset
+from .inputs import add_input_arguments, limit_threads
 from .localize import (ALL_PROTOCOLS, build_sift_map, estimator_config, format_table, FrameRecord,
                        get_settings, group_records, LocalizationSettings, localize_test_query,
-                       plot_success_curves, PRIOR_ESTIMATORS, rig_camera_height, SETTINGS,
+                       plot_success_curves, PRIOR_ESTIMATORS, rig_camera_height,
                        SiftMapConfig, submap_ground, summarize, VoteContext)
 from .pose_voting import checkpoint_likelihood, MatchLikelihood
 from .retrieval import (embed_test_data, evaluation_submaps, frames_per_submap, plot_recall_curves,
@@ -241,7 +242,9 @@ def build_parser(prog: str | None = None):
                     help="vote: tilt each query's up direction by this angle (an IMU's error; default 0)")
     ap.add_argument("--protocols", default=",".join(ALL_PROTOCOLS),
                     help=f"comma-separated subset of {','.join(ALL_PROTOCOLS)} (default all)")
-    ap.add_argument("--settings", default=None, help=f"named localisation settings: {', '.join(SETTINGS)}")
+    ap.add_argument("--localization-preset", dest="settings", default=None,
+                    choices=configs.names("localization"), help="named localisation settings (default kit)")
+    ap.add_argument("--settings", dest="settings", help=argparse.SUPPRESS)   # the name before
     ap.add_argument("--traversal", default=None,
                     help="test traversal: default the held-out one; 'all', 'mapping' or a run name")
     ap.add_argument("--frame-stride", type=int, default=1, help="evaluate every n-th query image (default 1)")
@@ -257,7 +260,7 @@ def main(argv=None, prog: str | None = None) -> int:
         os.environ["MMN_PROGRESS"] = "0"
     protocols = tuple(p.strip() for p in args.protocols.split(",") if p.strip())
     estimators = tuple(e.strip() for e in args.estimator.split(",") if e.strip())
-    info = resolve_dataset(args.path, args.preset, args.seed)
+    info = dataset_from_args(args)
     ckpt = resolve_checkpoint(args.checkpoint)
     model, _ = load_checkpoint(ckpt)
     limit_threads()

@@ -1,19 +1,20 @@
-"""Where a stage's inputs come from: a world or a dataset from a folder or from a preset and seed,
-and the kit's thread budget. Every stage's ``main``, the demo and the notebooks resolve their inputs
-here, once; checkpoints are resolved by :func:`mmn.checkpoint.resolve_checkpoint`.
+"""Where a stage's inputs come from: the one command-line convention for naming a world or a
+dataset (:func:`add_input_arguments`), a world from a folder or a preset and seed, and the kit's
+thread budget. Every stage's ``main``, the demo and the notebooks resolve their world here, once;
+datasets are resolved by :func:`mmn.dataset.resolve_dataset` (the same options, a layer up),
+checkpoints by :func:`mmn.checkpoint.resolve_checkpoint`.
 
 Example:
-    >>> from mmn.inputs import resolve_dataset
-    >>> info = resolve_dataset(preset="tiny", seed=0)   # generated and mined if missing  # doctest: +SKIP
+    >>> from mmn.inputs import resolve_world
+    >>> world = resolve_world(preset="tiny", seed=0)   # generated if missing  # doctest: +SKIP
 """
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
-import torch
-
-from . import dataset as D, world as W
+from . import configs, world as W
 from .errors import ConfigError, MissingFileError
 
 #: The kit's CPU budget: the machines it is made for have two cores.
@@ -34,44 +35,68 @@ def resolve_world(path=None, preset: str | None = None, seed: int = 0) -> W.Worl
             raise MissingFileError("not a world folder (no world.json)", p)
         return W.World(p)
     if preset is None:
-        raise ConfigError("give a world folder, or --preset (and --seed)")
+        raise ConfigError("give a world folder (--world), or --world-preset (and --world-seed)")
     return W.ensure_world(preset, seed=seed)
 
 
-def resolve_dataset(path=None, preset: str | None = None, seed: int = 0, *,
-                    held_out_only: bool = False) -> D.DatasetInfo:
-    """A :class:`mmn.dataset.DatasetInfo` from a dataset folder, a world folder (its dataset is
-    built if missing) or a preset and seed (the world is generated if missing).
+def add_input_arguments(parser, *, dataset: bool = True, checkpoint: bool = True,
+                        default_world_preset: str | None = None, seed_means_world: bool = True) -> None:
+    """The kit's one input convention, for every stage that reads a world or a dataset.
+
+    A stage names its inputs with flags that say what they are: ``--dataset DIR`` (a built dataset),
+    ``--world DIR`` (a world folder; a dataset stage builds its dataset if missing), or
+    ``--world-preset NAME --world-seed N`` (the world generated under the data root if missing), and
+    ``--checkpoint FILE``. ``--seed`` is always the seed of the stage's own random steps, never the
+    world's. Read the parsed arguments back with :func:`dataset_from_args` / :func:`world_from_args`.
+
+    Args:
+        parser: an ``argparse.ArgumentParser``.
+        dataset: add ``--dataset``.
+        checkpoint: add ``--checkpoint``.
+        default_world_preset: the world preset used when no folder is given (None: one is required).
+        seed_means_world: the stage has no seed of its own, and its recorded commands used ``--seed``
+            for the world seed: keep that spelling working (hidden).
+    """
+    g = parser.add_argument_group("inputs")
+    if dataset:
+        g.add_argument("--dataset", type=Path, default=None, help="a dataset folder (python -m mmn dataset)")
+    g.add_argument("--world", type=Path, default=None,
+                   help="a world folder" + (" (its dataset is built if missing)" if dataset else ""))
+    g.add_argument("--world-preset", default=default_world_preset, choices=configs.names("world"),
+                   help="a world preset instead of a folder, generated under the data root if missing"
+                        + (f" (default {default_world_preset})" if default_world_preset else ""))
+    g.add_argument("--world-seed", type=int, default=0, help="the world's seed (with --world-preset)")
+    if checkpoint:
+        g.add_argument("--checkpoint", default=None, help="MatchNet checkpoint (default: the shipped one)")
+    # the spellings before this convention, so that recorded commands still run
+    parser.add_argument("legacy_path", nargs="?", type=Path, default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--preset", dest="world_preset", help=argparse.SUPPRESS)
+    if seed_means_world:
+        parser.add_argument("--seed", dest="world_seed", type=int, help=argparse.SUPPRESS)
+
+
+def folder_of(args) -> Path | None:
+    """The one input folder the options name (``--dataset``, ``--world`` or the old positional), or None.
 
     Raises:
-        MissingFileError: ``path`` is neither a dataset nor a world folder.
-        ConfigError: neither a folder nor a preset.
+        ConfigError: more than one folder given.
     """
-    if path is not None:
-        p = Path(path)
-        if (p / "dataset.json").exists():
-            return D.DatasetInfo(p)
-        if (p / "world.json").exists():
-            return D.ensure_dataset(W.World(p), held_out_only=held_out_only)
-        raise MissingFileError("neither a dataset (dataset.json) nor a world (world.json) folder", p)
-    if preset is None:
-        raise ConfigError("give a dataset or world folder, or --preset (and --seed)")
-    return D.ensure_dataset(W.ensure_world(preset, seed=seed), held_out_only=held_out_only)
+    given = [p for p in (getattr(args, "dataset", None), args.world, args.legacy_path) if p is not None]
+    if len(given) > 1:
+        raise ConfigError(f"give one input folder, not {len(given)} ({', '.join(map(str, given))})")
+    return given[0] if given else None
 
 
-def add_input_arguments(parser) -> None:
-    """The input options of every stage that reads a dataset and a checkpoint: a positional
-    dataset or world folder, ``--preset`` and ``--seed`` instead of it, ``--checkpoint``
-    (resolve them with :func:`resolve_dataset` and :func:`mmn.checkpoint.resolve_checkpoint`)."""
-    parser.add_argument("path", nargs="?", default=None, help="a dataset folder or a world folder")
-    parser.add_argument("--preset", default=None, help="world preset instead of a folder (tiny, small, full)")
-    parser.add_argument("--seed", type=int, default=0, help="world seed (with --preset)")
-    parser.add_argument("--checkpoint", default=None, help="MatchNet checkpoint (default: the shipped one)")
+def world_from_args(args) -> W.World:
+    """The world that :func:`add_input_arguments`' options name (see :func:`resolve_world`)."""
+    return resolve_world(folder_of(args), args.world_preset, args.world_seed)
 
 
 def limit_threads(max_threads: int = MAX_THREADS) -> int:
     """At most ``max_threads`` torch threads (more only oversubscribe a small machine); returns the
     number in use."""
+    import torch   # lazy: the data stages that parse inputs need no torch
+
     if torch.get_num_threads() > max_threads:
         torch.set_num_threads(max_threads)
     return torch.get_num_threads()

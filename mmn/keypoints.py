@@ -36,6 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import classes
+from .configs import Config
 from .errors import DataFormatError
 from .lidar_map import load_map
 from .utils import derive_seed, import_open3d, progress
@@ -47,7 +48,7 @@ SIFT_BASE_SIGMA = 1.6
 
 # ===================================================================================== ISS (3D)
 @dataclass(frozen=True)
-class IssConfig:
+class IssConfig(Config):
     """ISS detector settings (metres)."""
 
     salient_radius: float = 1.0     # neighbourhood of the scatter matrix (= the volume radius)
@@ -127,7 +128,7 @@ def repeatability(kp_a: np.ndarray, kp_b: np.ndarray, tolerance_m: float) -> flo
 
 # ==================================================================================== SIFT (2D)
 @dataclass(frozen=True)
-class SiftConfig:
+class SiftConfig(Config):
     """OpenCV SIFT settings: OpenCV's defaults (Lowe's) except the contrast threshold.
 
     The authors ran VLFeat's SIFT with its defaults, whose peak threshold is 0 (no contrast filter);

@@ -26,14 +26,16 @@ import dataclasses
 import os
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from . import classes
+from . import classes, configs
 from .errors import ConfigError, DataFormatError, MissingFileError, MMNWarning
+from .configs import Config
 from .geometry import invert_se3
+from .inputs import add_input_arguments, folder_of, world_from_args
 from .pointcloud import read_cloud, write_cloud
 from .robotcar import InsTable, read_ins, RobotCarRun
 from .utils import import_open3d, progress, read_json, rng, run_stage, write_json_atomic
@@ -44,7 +46,7 @@ INDEX_FORMAT = "mmn-lidar-map/1"
 
 # ================================================================================ configuration
 @dataclass
-class MapConfig:
+class MapConfig(Config):
     """How submaps are cut and how the ground is removed."""
 
     submap_length_m: float = 60.0
@@ -63,7 +65,7 @@ class MapConfig:
     format: str = "pcd"               # "pcd" or "ply"
     seed: int = 0
 
-    def __post_init__(self):
+    def validate(self):
         if self.ground not in ("grid", "plane"):
             raise ConfigError(f"ground removal must be 'grid' or 'plane', got {self.ground!r}")
         if self.format not in ("pcd", "ply"):
@@ -72,10 +74,8 @@ class MapConfig:
             raise ConfigError("submap_length_m must be positive")
 
 
-CONFS = {
-    "default": MapConfig(),
-    "paper": MapConfig(ground="plane"),
-}
+configs.register("map", "default", MapConfig(), "grid ground removal (follows slopes and kerbs)")
+configs.register("map", "paper", MapConfig(ground="plane"), "the paper's single-plane ground removal")
 
 
 # ===================================================================================== the data
@@ -590,26 +590,22 @@ def _runs_of(path: Path) -> list[tuple[Path, Path | None]]:
 def main(argv=None, prog=None) -> int:
     p = argparse.ArgumentParser(prog=prog or "python -m mmn.lidar_map", description=__doc__.split("\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog="PATH is a synthetic world folder (all its runs) or one RobotCar "
+                                epilog="--world is a synthetic world folder (all its runs) or one RobotCar "
                                        "run folder.")
-    p.add_argument("path", type=Path, help="world folder or run folder")
+    add_input_arguments(p, dataset=False, checkpoint=False)
     p.add_argument("--out", type=Path, help="output folder (one run only; default <world>/maps/<run>)")
-    p.add_argument("--conf", choices=sorted(CONFS), default="default",
+    p.add_argument("--map-preset", choices=configs.names("map"), default="default",
                    help="named configuration: 'default' (grid ground removal) or 'paper' (one plane)")
+    p.add_argument("--conf", dest="map_preset", help=argparse.SUPPRESS)   # the name before --map-preset
     p.add_argument("--ground", choices=["grid", "plane"], help="override the ground removal method")
     p.add_argument("--submap-length", type=float, help="metres of travel per submap (60)")
     p.add_argument("--format", choices=["pcd", "ply"], help="point-cloud file format (pcd)")
     p.add_argument("--overwrite", action="store_true", help="rebuild even if a map exists")
     args = p.parse_args(argv)
-    cfg = dataclasses.replace(CONFS[args.conf])
-    if args.ground:
-        cfg.ground = args.ground
-    if args.submap_length:
-        cfg.submap_length_m = args.submap_length
-    if args.format:
-        cfg.format = args.format
-    cfg.__post_init__()
-    runs = _runs_of(args.path)
+    overrides = {k: v for k, v in (("ground", args.ground), ("submap_length_m", args.submap_length),
+                                   ("format", args.format)) if v}
+    cfg = configs.get("map", args.map_preset, **overrides)
+    runs = _runs_of(folder_of(args) or world_from_args(args).path)
     if args.out and len(runs) > 1:
         raise ConfigError("--out takes one run; a world writes to <world>/maps/<run>")
     t = time.perf_counter()
@@ -622,9 +618,6 @@ def main(argv=None, prog=None) -> int:
     print(f"done in {time.perf_counter() - t:.1f} s")
     return 0
 
-
-if __name__ == "__main__":
-    raise SystemExit(run_stage(main, "map"))
 
 
 # ==================================================================================== figures
@@ -723,3 +716,7 @@ def plot_projection(image: np.ndarray, uv: np.ndarray, depth: np.ndarray, ax=Non
     ax.axis("off")
     ax.set_title(title or "lidar map projected into the image")
     return ax
+
+
+if __name__ == "__main__":
+    raise SystemExit(run_stage(main, "map"))

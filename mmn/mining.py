@@ -50,8 +50,8 @@ a scan and an image, which moves projections by 0.3-0.5 px and decides matches a
 splat size (0.1 m) were chosen by a sweep against the truth on the tiny world's training traversals;
 a relative margin (a fraction of the depth) only let recessed window corners through.
 
-Named configurations (hloc style): ``CONFS["paper"]`` (the paper's numbers; default) and
-``CONFS["authors-code"]`` (the values of the authors' released MATLAB code: more than 3 views, 38 px,
+Named configurations (``mmn.configs.get("mining", name)``): ``paper`` (the paper's numbers; default)
+and ``authors-code`` (the values of the authors' released MATLAB code: more than 3 views, 38 px,
 scale <= 2.5, a 10 px ground-truth radius and a grey-variance filter at test time, no occlusion test).
 """
 
@@ -65,7 +65,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import classes
+from . import classes, configs
+from .configs import Config
 from .errors import ConfigError, MMNWarning
 from .geometry import invert_se3, rotation_angle
 from .keypoints import iss_keypoints, IssConfig, sift_keypoints, SiftConfig, to_grey, valid_pixel_mask
@@ -81,7 +82,7 @@ R_ENU_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 
 # ================================================================================ configuration
 @dataclass(frozen=True)
-class MiningConfig:
+class MiningConfig(Config):
     """Every parameter of the mining (pixel lengths for the paper's fx = 400 camera)."""
 
     name: str = "paper"
@@ -124,7 +125,7 @@ class MiningConfig:
     truth_depth_tol_rel: float = 0.02
     seed: int = 0
 
-    def __post_init__(self):
+    def validate(self):
         if self.min_views < 1 or self.test_min_views < 1:
             raise ConfigError("min_views must be >= 1")
         for k in ("match_radius_px", "max_scale", "patch_side_px", "volume_radius_m",
@@ -138,27 +139,16 @@ class MiningConfig:
         if self.volume_points < 1 or self.patch_size < 8:
             raise ConfigError("volume_points must be >= 1 and patch_size >= 8")
 
-    def to_dict(self) -> dict:
-        return json.loads(json.dumps(dataclasses.asdict(self)))
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "MiningConfig":
-        d = dict(d)
-        d["iss"] = IssConfig(**d.get("iss", {}))
-        d["sift"] = SiftConfig(**d.get("sift", {}))
-        return cls(**d)
-
     def digest(self) -> str:
         """A short hash of every parameter (marks finished units as mined with this config)."""
         return hashlib.sha1(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
 
 
-CONFS = {
-    "paper": MiningConfig(),
-    "authors-code": MiningConfig(name="authors-code", min_views=4, suppression_2d_px=38.0,
-                                 max_scale=2.5, occlusion=False, test_match_radius_px=10.0,
-                                 test_min_patch_variance=300.0),
-}
+configs.register("mining", "paper", MiningConfig(), "the paper's numbers (default)")
+configs.register("mining", "authors-code",
+                MiningConfig(name="authors-code", min_views=4, suppression_2d_px=38.0, max_scale=2.5,
+                             occlusion=False, test_match_radius_px=10.0, test_min_patch_variance=300.0),
+                "the values of the authors' released MATLAB code")
 
 
 def test_iss_config(cfg: MiningConfig) -> IssConfig:
@@ -166,16 +156,6 @@ def test_iss_config(cfg: MiningConfig) -> IssConfig:
     if cfg.test_iss_non_max_radius is None:
         return cfg.iss
     return dataclasses.replace(cfg.iss, non_max_radius=float(cfg.test_iss_non_max_radius))
-
-
-def get_config(name: str = "paper", **overrides) -> MiningConfig:
-    """A named configuration with field overrides (``occlusion=False`` ...)."""
-    if name not in CONFS:
-        raise ConfigError(f"unknown mining configuration {name!r}; choose one of {sorted(CONFS)}")
-    try:
-        return dataclasses.replace(CONFS[name], **overrides)
-    except TypeError as e:
-        raise ConfigError(f"bad mining option: {e}") from None
 
 
 def pixel_scale(fx: float) -> float:

@@ -32,17 +32,16 @@ Loss (paper Eq. 1)
     mining (:func:`hardest_negative_distances`) and every in-batch negative (:func:`all_negative_terms`)
     are options beyond the paper.
 
-Presets (:data:`PRESETS`): ``paper`` (the exact configuration), ``cpu`` (the students' default, sized
+Presets (``mmn.configs.get("model", name)``): ``paper`` (the exact configuration), ``cpu`` (the students' default, sized
 by ``benchmarks/bench_train.py`` to train in minutes on 2 CPU cores)
 and ``tiny`` (CI). Each states in ``differs_from_paper`` how it departs from the paper.
 
-``python -m mmn.network --preset cpu`` prints parameter counts and the shapes through both branches.
+``python -m mmn.network --model-preset cpu`` prints parameter counts and the shapes through both branches.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 from dataclasses import dataclass
 
@@ -51,6 +50,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from . import configs
+from .configs import Config
 from .errors import CheckpointError, ConfigError, DataFormatError, MissingFileError
 from .utils import progress as progress_bar
 
@@ -77,7 +78,7 @@ DESCRIPTOR_DIMS = (64, 128, 256)  # the paper's; others are allowed (a warning-f
 
 # ------------------------------------------------------------------------------------ configuration
 @dataclass(frozen=True)
-class ModelConfig:
+class ModelConfig(Config):
     """Everything that defines the architecture (stored in every checkpoint as a plain dict)."""
 
     descriptor_dim: int = 128          # D (paper: 64, 128, 256)
@@ -95,7 +96,7 @@ class ModelConfig:
     preset: str = "custom"
     differs_from_paper: str = ""
 
-    def __post_init__(self):
+    def validate(self):
         if int(self.descriptor_dim) < 1:
             raise ConfigError(f"descriptor_dim must be >= 1, got {self.descriptor_dim}")
         if self.patch_size < 16 or self.patch_size % 8:
@@ -113,22 +114,8 @@ class ModelConfig:
         if self.pad_mode not in PAD_MODES:
             raise ConfigError(f"pad_mode must be one of {PAD_MODES}, got {self.pad_mode!r}")
 
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
 
-    @classmethod
-    def from_dict(cls, d: dict) -> "ModelConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ConfigError(f"unknown model config keys {unknown} (known: {sorted(known)})")
-        return cls(**d)
-
-    def replace(self, **changes) -> "ModelConfig":
-        return dataclasses.replace(self, **changes)
-
-
-PRESETS: dict[str, ModelConfig] = {
+_PRESETS = {
     "paper": ModelConfig(
         preset="paper",
         differs_from_paper=(
@@ -149,7 +136,7 @@ PRESETS: dict[str, ModelConfig] = {
             "FC layer (the paper had none but started from ImageNet weights: from scratch without "
             "batch norm the descriptors stay collapsed and recall stays at chance); same layers, "
             "pools, heads (FC 512, FC 512-256, D=128), T-Nets and L2 as the paper. Trained from "
-            "scratch with a larger learning rate (mmn.train.TRAIN_PRESETS).")),
+            "scratch with a larger learning rate (the train preset of the same name).")),
     "tiny": ModelConfig(
         descriptor_dim=64, patch_size=32, num_points=128, image_width=0.25, point_width=0.25,
         input_tnet=False, feature_tnet=False, batch_norm=True,
@@ -160,12 +147,8 @@ PRESETS: dict[str, ModelConfig] = {
 }
 
 
-def get_preset(name: str, **overrides) -> ModelConfig:
-    """A named :class:`ModelConfig`, optionally with fields overridden (``descriptor_dim=64``)."""
-    if name not in PRESETS:
-        raise ConfigError(f"unknown model preset {name!r}; choose one of {sorted(PRESETS)}")
-    cfg = PRESETS[name]
-    return cfg.replace(**overrides) if overrides else cfg
+for _name, _cfg in _PRESETS.items():
+    configs.register("model", _name, _cfg, _cfg.differs_from_paper.split(".")[0])
 
 
 def _channels(c: int, width: float) -> int:
@@ -403,7 +386,7 @@ class MatchNet(nn.Module):
 
     def __init__(self, config: ModelConfig | None = None):
         super().__init__()
-        self.config = config or PRESETS["paper"]
+        self.config = config or configs.get("model", "paper")
         self.image_branch = ImageBranch(self.config)
         self.point_branch = PointBranch(self.config)
 
@@ -478,7 +461,7 @@ def fold_batch_norm(branch: "ImageBranch") -> "ImageBranch":
 def build_model(config: ModelConfig | str | dict = "paper") -> MatchNet:
     """A MatchNet from a preset name, a :class:`ModelConfig` or its dict."""
     if isinstance(config, str):
-        config = get_preset(config)
+        config = configs.get("model", config)
     elif isinstance(config, dict):
         config = ModelConfig.from_dict(config)
     return MatchNet(config)
@@ -715,11 +698,12 @@ def triplet_loss(p: torch.Tensor, q_pos: torch.Tensor, q_neg: torch.Tensor, alph
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     parser = argparse.ArgumentParser(prog=prog, description="Print a MatchNet preset: parameter counts "
                                      "and the tensor shapes through both branches.")
-    parser.add_argument("--preset", default="cpu", choices=sorted(PRESETS))
+    parser.add_argument("--model-preset", default="cpu", choices=configs.names("model"))
+    parser.add_argument("--preset", dest="model_preset", help=argparse.SUPPRESS)   # the name before
     parser.add_argument("--descriptor-dim", type=int, default=None, help="override D")
     args = parser.parse_args(argv)
     overrides = {} if args.descriptor_dim is None else {"descriptor_dim": args.descriptor_dim}
-    print(describe(build_model(get_preset(args.preset, **overrides))))
+    print(describe(build_model(configs.get("model", args.model_preset, **overrides))))
     return 0
 
 

@@ -60,9 +60,10 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, DistributedSampler
 
-from . import __version__, network
+from . import __version__, configs, network
 from .dataset import RetrievalSet, TripletDataset
 from .errors import ConfigError, MissingFileError, MMNWarning
+from .configs import Config
 from .checkpoint import (CHECKPOINT_FORMAT, export_checkpoint, load_model_state, parameter_hash,
                          read_checkpoint, save_checkpoint)
 from .network import MatchNet, ModelConfig
@@ -74,22 +75,26 @@ from .utils import (atomic_path, derive_seed, progress, rng, run_stage, write_js
 
 PAPER_LEARNING_RATE = 6e-5
 
-# Optimisation defaults per model preset. The paper: batch 64, Adam 6e-5, 20 epochs (authors' code).
+# Optimisation defaults per model preset (the train configurations of the same names). The paper: batch 64, Adam 6e-5, 20 epochs (authors' code).
 # cpu / tiny start from scratch, where 6e-5 learns too slowly: their rates were chosen by measurement
 # (recall after a fixed number of steps on the synthetic set, see the report of issue 4).
-TRAIN_PRESETS: dict[str, dict[str, Any]] = {
+TRAINING_DEFAULTS: dict[str, dict[str, Any]] = {
     "paper": {"batch_size": 64, "lr": PAPER_LEARNING_RATE, "epochs": 20},
     "cpu": {"batch_size": 32, "lr": 3e-4, "epochs": 10},
     "tiny": {"batch_size": 32, "lr": 1e-3, "epochs": 3},
 }
+
+for _name in TRAINING_DEFAULTS:
+    configs.register("train", _name, lambda _preset=_name, **overrides: TrainConfig(preset=_preset, **overrides),
+                     f"the {_name} model preset and its optimisation defaults")
 
 STEP_COLUMNS = ("step", "epoch", "loss", "d_pos", "d_neg", "data_s", "step_s", "batch")
 
 
 # ------------------------------------------------------------------------------------ configuration
 @dataclass
-class TrainConfig:
-    """A training run. ``None`` fields take the preset's value (:data:`TRAIN_PRESETS`)."""
+class TrainConfig(Config):
+    """A training run. ``None`` fields take the preset's value (:data:`TRAINING_DEFAULTS`)."""
 
     data: str = "synthetic:2000"          # a dataset folder (mmn.dataset) or "synthetic:N"
     out: str = "runs/matchnet"
@@ -116,12 +121,14 @@ class TrainConfig:
     device: str = "auto"                  # "auto", "cpu", "cuda"
     progress: bool = True
 
+    def validate(self):
+        if self.preset not in TRAINING_DEFAULTS:
+            raise ConfigError(f"unknown preset {self.preset!r}; choose one of {list(TRAINING_DEFAULTS)}")
+
     def resolved(self) -> "TrainConfig":
         """A copy with the preset's defaults filled in."""
-        if self.preset not in TRAIN_PRESETS:
-            raise ConfigError(f"unknown preset {self.preset!r}; choose one of {sorted(TRAIN_PRESETS)}")
         d = dataclasses.asdict(self)
-        for key, value in TRAIN_PRESETS[self.preset].items():
+        for key, value in TRAINING_DEFAULTS[self.preset].items():
             if d[key] is None:
                 d[key] = value
         cfg = TrainConfig(**d)
@@ -138,11 +145,11 @@ class TrainConfig:
 
     def model_config(self) -> ModelConfig:
         overrides = {} if self.descriptor_dim is None else {"descriptor_dim": int(self.descriptor_dim)}
-        return network.get_preset(self.preset, **overrides)
+        return configs.get("model", self.preset, **overrides)
 
     def command_line(self) -> str:
         """An equivalent ``python -m mmn train`` command."""
-        args = ["python", "-m", "mmn", "train", "--data", self.data, "--model-preset", self.preset, "--out", self.out]
+        args = ["python", "-m", "mmn", "train", "--dataset", self.data, "--model-preset", self.preset, "--out", self.out]
         defaults = TrainConfig()
         for f in dataclasses.fields(self):
             if f.name in ("data", "preset", "out", "progress"):
@@ -517,57 +524,184 @@ def _batch_step_seed(seed: int, what: str, step: int, rank: int) -> int:
 def train(config: TrainConfig, dataset=None, val_set=None, command: str | None = None) -> TrainResult:
     """Train (or ``config.resume``) a MatchNet; the Python face of ``python -m mmn train``.
 
-    ``dataset`` / ``val_set`` replace the ones ``config.data`` names (any objects with the
-    ``TripletDataset`` / ``RetrievalSet`` interface); ``val_set=False`` disables validation.
+    A run is a sequence of named steps on one :class:`RunState`: :func:`start_run` (resume or start,
+    model, optimiser, data, run folder), then per epoch :func:`epoch_loader`, :func:`train_step` per
+    batch and :func:`end_epoch`, then :func:`finish_run`.
+
+    Args:
+        config: the run; ``None`` fields take the model preset's training defaults.
+        dataset: replaces the training set ``config.data`` names (the ``TripletDataset`` interface).
+        val_set: replaces the validation set (the ``RetrievalSet`` interface); ``False`` disables
+            validation.
+        command: the command recorded in the run folder (default: the equivalent CLI command).
+
+    Returns:
+        A :class:`TrainResult`.
     """
     cfg = config.resolved()
-    run_dir = Path(cfg.out)
     ddp = setup_distributed(cfg.device)
     try:
-        return _train(cfg, run_dir, ddp, dataset, val_set, command)
+        state = start_run(cfg, ddp, dataset, val_set, command)
+        for epoch in state.epoch_bar:
+            if state.stopped:
+                break
+            for batch in epoch_loader(state, epoch):
+                train_step(state, epoch, batch)
+                if state.stopped:
+                    break
+                if cfg.checkpoint_every and state.global_step % cfg.checkpoint_every == 0:
+                    save_last(state)
+            state.batch_bar.close()
+            if state.epoch_batch < state.batches_per_epoch:
+                break                    # stopped by --max-steps part-way through the epoch
+            end_epoch(state, epoch)
+        return finish_run(state)
     finally:
         if ddp.initialised_here and dist.is_initialized():
             dist.destroy_process_group()
 
 
-def _train(cfg: TrainConfig, run_dir: Path, ddp: Dist, dataset, val_set, command) -> TrainResult:
-    model_config = cfg.model_config()
-    command = command or cfg.command_line()
+@dataclass
+class RunState:
+    """Everything one training run carries from step to step.
 
-    # ---- resume: the stored configuration wins, except the fields that do not change a step
-    ckpt = None
-    if cfg.resume:
-        ckpt = read_checkpoint(run_dir / "last.pt", map_location="cpu")
-        stored = TrainConfig(**{**ckpt["train_config"], "progress": cfg.progress})
-        diffs = [f"{f.name}: run {getattr(stored, f.name)!r}, now {getattr(cfg, f.name)!r}"
-                 for f in dataclasses.fields(cfg)
-                 if f.name not in RESUMABLE_CHANGES and getattr(stored, f.name) != getattr(cfg, f.name)]
-        if diffs:
-            raise ConfigError("--resume with a different configuration than the run in "
-                              f"{run_dir}: " + "; ".join(diffs))
-        model_config = ModelConfig.from_dict(ckpt["model_config"])
-        commands = list(ckpt.get("commands", [ckpt.get("command", "")])) + [command]
-    else:
+    What a checkpoint stores (model, optimiser, history, position) and what this call measures
+    (data wait, throughput). ``epoch`` / ``epoch_batch`` is where a resume would continue: the epoch
+    and the batches done in it; ``saved_step`` the step whose state is on disk.
+    """
+
+    cfg: TrainConfig
+    ddp: Dist
+    run_dir: Path
+    model_config: ModelConfig
+    model: MatchNet
+    net: torch.nn.Module                  # the model, wrapped for data-parallel runs
+    optimizer: torch.optim.Optimizer
+    dataset: Any
+    val_set: Any
+    commands: list[str]
+    steps: dict[str, list]
+    epochs_log: list[dict]
+    best: dict | None
+    start_epoch: int
+    start_batch: int
+    global_step: int
+    batches_per_epoch: int
+    per_replica: int
+    log_file: Any = None
+    epoch: int = 0
+    epoch_batch: int = 0
+    saved_step: int = 0
+    wait_total: float = 0.0
+    step_total: float = 0.0
+    triplets_here: int = 0
+    epoch_bar: Any = None
+    batch_bar: Any = None
+    t_prev: float = 0.0
+
+    @property
+    def last_path(self) -> Path:
+        return self.run_dir / "last.pt"
+
+    @property
+    def best_path(self) -> Path:
+        return self.run_dir / "best.pt"
+
+    @property
+    def stopped(self) -> bool:
+        """--max-steps reached."""
+        return self.cfg.max_steps is not None and self.global_step >= self.cfg.max_steps
+
+    @property
+    def data_wait_share(self) -> float:
+        return self.wait_total / max(self.step_total, 1e-9)
+
+    @property
+    def triplets_per_second(self) -> float:
+        return self.triplets_here / max(self.step_total, 1e-9)
+
+    def metrics(self) -> dict:
+        return _metrics(self.epochs_log, self.best)
+
+    def checkpoint_payload(self, metrics: dict | None = None) -> dict:
+        """What ``last.pt`` / ``best.pt`` hold at the current position."""
+        cols = list(STEP_COLUMNS)
+        table = torch.tensor([self.steps[c] for c in cols], dtype=torch.float64).T.reshape(-1, len(cols))
+        return {"format": CHECKPOINT_FORMAT, "model_state": self.model.state_dict(),
+                "model_config": self.model_config.to_dict(), "train_config": dataclasses.asdict(self.cfg),
+                "metrics": self.metrics() if metrics is None else metrics, "command": self.commands[0],
+                "commands": self.commands, "seed": self.cfg.seed, "epoch": self.epoch,
+                "epoch_batch": self.epoch_batch, "step": self.global_step, "world_size": self.ddp.world_size,
+                "optimizer_state": self.optimizer.state_dict(), "rng": _rng_states(),
+                "history": {"step_columns": cols, "steps": table, "epochs": self.epochs_log},
+                "versions": _versions()}
+
+
+def read_resume_checkpoint(cfg: TrainConfig, run_dir: Path) -> dict | None:
+    """The run's ``last.pt`` when ``cfg.resume`` (its configuration must match), else None.
+
+    Raises:
+        ConfigError: a resume whose configuration differs in a field that changes what a step
+            computes, or a fresh run into a folder that already holds one (without ``overwrite``).
+    """
+    if not cfg.resume:
         if (run_dir / "last.pt").exists() and not cfg.overwrite:
             raise ConfigError(f"{run_dir} already holds a run (last.pt): pass --resume to continue it, "
                               "--overwrite to start afresh, or choose another --out")
-        commands = [command]
+        return None
+    ckpt = read_checkpoint(run_dir / "last.pt", map_location="cpu")
+    # the stored configuration wins, except the fields that do not change a step
+    stored = TrainConfig(**{**ckpt["train_config"], "progress": cfg.progress})
+    diffs = [f"{f.name}: run {getattr(stored, f.name)!r}, now {getattr(cfg, f.name)!r}"
+             for f in dataclasses.fields(cfg)
+             if f.name not in RESUMABLE_CHANGES and getattr(stored, f.name) != getattr(cfg, f.name)]
+    if diffs:
+        raise ConfigError("--resume with a different configuration than the run in "
+                          f"{run_dir}: " + "; ".join(diffs))
+    return ckpt
 
-    # ---- model (identical initialisation on every rank), optional ImageNet conv weights
+
+def build_model(cfg: TrainConfig, model_config: ModelConfig, fresh: bool, ddp: Dist):
+    """(model, model config, Adam optimiser): the same initialisation on every rank, optionally
+    ImageNet VGG16 convolutions (a fresh run only)."""
     torch.manual_seed(derive_seed(cfg.seed, "init"))
     model = MatchNet(model_config)
-    if cfg.vgg_weights and ckpt is None:
+    if cfg.vgg_weights and fresh:
         network.load_vgg16_weights(model, cfg.vgg_weights)
         model_config = model.config
-    elif ckpt is None and not model_config.batch_norm and model_config.image_weights is None and ddp.is_main:
+    elif fresh and not model_config.batch_norm and model_config.image_weights is None and ddp.is_main:
         warnings.warn("training without batch norm from scratch (no --vgg-weights): the paper started "
                       "from ImageNet VGG16 weights, and in our measurements a from-scratch model without "
                       "batch norm stayed at chance recall; consider --vgg-weights or the cpu preset",
                       MMNWarning)
     model.to(ddp.device)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=(0.9, 0.999))
+    return model, model_config, optimizer
 
-    # ---- data
+
+def _restore_history(ckpt: dict) -> tuple[dict[str, list], list[dict], dict | None]:
+    steps: dict[str, list] = {c: [] for c in STEP_COLUMNS}
+    hist = ckpt["history"]
+    table = hist["steps"]
+    for j, c in enumerate(hist["step_columns"]):
+        steps[c] = table[:, j].tolist()
+    for c in ("step", "epoch", "batch"):
+        steps[c] = [int(s) for s in steps[c]]
+    return steps, list(hist["epochs"]), ckpt["metrics"].get("best")
+
+
+def start_run(cfg: TrainConfig, ddp: Dist, dataset=None, val_set=None, command: str | None = None) -> RunState:
+    """Step 1: resume or start, build the model and optimiser, open the data and the run folder."""
+    run_dir = Path(cfg.out)
+    command = command or cfg.command_line()
+    ckpt = read_resume_checkpoint(cfg, run_dir)
+    if ckpt is None:
+        model_config, commands = cfg.model_config(), [command]
+    else:
+        model_config = ModelConfig.from_dict(ckpt["model_config"])
+        commands = list(ckpt.get("commands", [ckpt.get("command", "")])) + [command]
+    model, model_config, optimizer = build_model(cfg, model_config, ckpt is None, ddp)
+
     if dataset is None or val_set is None:
         own_train, own_val = open_datasets(cfg, model_config.num_points,
                                            with_val=val_set is None and cfg.val_every > 0)
@@ -578,193 +712,185 @@ def _train(cfg: TrainConfig, run_dir: Path, ddp: Dist, dataset, val_set, command
     if len(dataset) == 0:
         raise ConfigError("the training set is empty")
 
-    # ---- state
     steps: dict[str, list] = {c: [] for c in STEP_COLUMNS}
-    epochs_log: list[dict] = []
-    best: dict | None = None
-    start_epoch, start_batch, global_step = 0, 0, 0
+    epochs_log, best, position = [], None, (0, 0, 0)
     if ckpt is not None:
         load_model_state(model, ckpt)
         optimizer.load_state_dict(ckpt["optimizer_state"])
         _set_rng_states(ckpt["rng"])
-        hist = ckpt["history"]
-        table = hist["steps"]
-        for j, c in enumerate(hist["step_columns"]):
-            steps[c] = table[:, j].tolist()
-        steps["step"] = [int(s) for s in steps["step"]]
-        steps["epoch"] = [int(s) for s in steps["epoch"]]
-        steps["batch"] = [int(s) for s in steps["batch"]]
-        epochs_log = list(hist["epochs"])
-        best = ckpt["metrics"].get("best")
-        start_epoch, start_batch, global_step = ckpt["epoch"], ckpt["epoch_batch"], ckpt["step"]
+        steps, epochs_log, best = _restore_history(ckpt)
+        position = (ckpt["epoch"], ckpt["epoch_batch"], ckpt["step"])
 
     net = model
     if ddp.enabled:
         net = torch.nn.parallel.DistributedDataParallel(
             model, device_ids=[ddp.device.index] if ddp.device.type == "cuda" else None)
-
-    run_dir.mkdir(parents=True, exist_ok=True)
-    log_path = run_dir / "log.jsonl"
-    if ddp.is_main and ckpt is None:   # a fresh run: nothing of an overwritten one may survive
-        for name in ("last.pt", "best.pt", "metrics.json", "replicas.json", "loss_curve.png"):
-            (run_dir / name).unlink(missing_ok=True)
-    if ddp.is_main:
-        write_json_atomic(run_dir / "config.json", {"train": dataclasses.asdict(cfg), "model": model_config.to_dict(),
-                                                    "command": commands[0], "commands": commands,
-                                                    "world_size": ddp.world_size,
-                                                    "versions": _versions()})
-        # the log restarts from the checkpoint's history, so it never holds steps that were undone
-        write_text_atomic(log_path, "".join(json.dumps(r) + "\n" for r in _log_records(steps, epochs_log)))
-    log_file = open(log_path, "a") if ddp.is_main else None
-
-    def checkpoint_payload(epoch: int, epoch_batch: int, metrics: dict) -> dict:
-        cols = list(STEP_COLUMNS)
-        table = torch.tensor([steps[c] for c in cols], dtype=torch.float64).T.reshape(-1, len(cols))
-        return {"format": CHECKPOINT_FORMAT, "model_state": model.state_dict(),
-                "model_config": model_config.to_dict(), "train_config": dataclasses.asdict(cfg),
-                "metrics": metrics, "command": commands[0], "commands": commands, "seed": cfg.seed, "epoch": epoch,
-                "epoch_batch": epoch_batch, "step": global_step, "world_size": ddp.world_size,
-                "optimizer_state": optimizer.state_dict(), "rng": _rng_states(),
-                "history": {"step_columns": cols, "steps": table, "epochs": epochs_log},
-                "versions": _versions()}
-
-    last_path = run_dir / "last.pt"
-    best_path = run_dir / "best.pt"
     per_replica = math.ceil(len(dataset) / ddp.world_size)
     if cfg.epoch_size is not None:
         per_replica = min(per_replica, math.ceil(cfg.epoch_size / ddp.world_size))
-    n_batches = math.ceil(per_replica / cfg.batch_size)
-    wait_total = step_total = 0.0
-    steps_here = triplets_here = 0
-    stop = cfg.max_steps is not None and global_step >= cfg.max_steps
-    position = (start_epoch, start_batch)     # where a resume would continue: (epoch, batches done in it)
-    saved_step = global_step                  # the step whose state is on disk (or untrained)
-    epoch_bar = progress(range(start_epoch, cfg.epochs), desc="epochs", disable=not (cfg.progress and ddp.is_main))
-    for epoch in epoch_bar:
-        if stop:
-            break
-        first_batch = start_batch if epoch == start_epoch else 0
-        if hasattr(dataset, "set_epoch"):
-            dataset.set_epoch(epoch)
-        sampler = ResumableDistributedSampler(dataset, ddp.world_size, ddp.rank, cfg.seed,
-                                              start=first_batch * cfg.batch_size, per_replica=per_replica)
-        sampler.set_epoch(epoch)
-        loader = DataLoader(dataset, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.num_workers,
-                            pin_memory=ddp.device.type == "cuda",
-                            generator=torch.Generator().manual_seed(derive_seed(cfg.seed, "loader", epoch, ddp.rank)),
-                            worker_init_fn=_worker_init if cfg.num_workers else None)
-        model.train()
-        bar = progress(total=n_batches, initial=first_batch, desc=f"epoch {epoch + 1}/{cfg.epochs}", leave=False,
-                       disable=not (cfg.progress and ddp.is_main))
-        t_prev = time.perf_counter()
-        batch_index = first_batch
-        for batch in loader:
-            t_data = time.perf_counter()
-            # everything random in the step comes from (seed, step, rank): resume is bitwise exact
-            torch.manual_seed(_batch_step_seed(cfg.seed, "dropout", global_step, ddp.rank))
-            aug = torch.Generator(device="cpu").manual_seed(_batch_step_seed(cfg.seed, "augment", global_step, ddp.rank))
-            anchor = batch["anchor"]
-            positive, negative = batch["positive"].float(), batch["negative"].float()
-            if cfg.augment:
-                positive, negative = augment_volumes(positive, aug), augment_volumes(negative, aug)
-            anchor = anchor.to(ddp.device, non_blocking=True)
-            positive = positive.to(ddp.device, non_blocking=True)
-            negative = negative.to(ddp.device, non_blocking=True)
-            p, q_pos, q_neg = net(anchor, positive, negative)
-            loss, d_pos, d_neg = network.triplet_loss(
-                p, q_pos, q_neg, alpha=cfg.alpha, hard_negatives=cfg.hard_negatives,
-                volume_id=batch.get("volume_id"), neg_volume_id=batch.get("neg_volume_id"),
-                all_negatives=cfg.all_negatives)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            loss_value = float(loss.detach())
-            if not math.isfinite(loss_value):
-                raise ConfigError(f"the loss became {loss_value} at step {global_step}; lower the learning rate")
-            global_step += 1
-            batch_index += 1
-            position = (epoch, batch_index)
-            t_end = time.perf_counter()
-            wait, total = t_data - t_prev, t_end - t_prev
-            t_prev = t_end
-            wait_total += wait
-            step_total += total
-            steps_here += 1
-            triplets_here += len(anchor) * ddp.world_size
-            record = {"step": global_step, "epoch": epoch, "loss": loss_value, "d_pos": float(d_pos.detach().mean()),
-                      "d_neg": float(d_neg.detach().mean()), "data_s": wait, "step_s": total, "batch": len(anchor)}
-            for c in STEP_COLUMNS:
-                steps[c].append(record[c])
-            if log_file:
-                log_file.write(json.dumps({"kind": "step", **record}) + "\n")
-            bar.update(1)
-            bar.set_postfix(loss=f"{loss_value:.3f}", wait=f"{wait_total / max(step_total, 1e-9):.0%}")
-            stop = cfg.max_steps is not None and global_step >= cfg.max_steps
-            if stop:
-                break
-            if cfg.checkpoint_every and global_step % cfg.checkpoint_every == 0:
-                if ddp.is_main:
-                    log_file.flush()
-                    save_checkpoint(last_path, checkpoint_payload(*position, _metrics(epochs_log, best)))
-                saved_step = global_step
-        bar.close()
-        if batch_index < n_batches:      # stopped by --max-steps part-way through the epoch
-            break
-        position = (epoch + 1, 0)
-        # ---- end of epoch: validation, logs, checkpoints
-        # from the history, so that a resumed epoch reports the same mean as an uninterrupted one
-        epoch_losses = [l for l, e in zip(steps["loss"], steps["epoch"]) if e == epoch]
-        record = {"epoch": epoch, "step": global_step,
-                  "train_loss": float(np.mean(epoch_losses)) if epoch_losses else float("nan"),
-                  "data_wait_share": wait_total / max(step_total, 1e-9)}
-        if val_set is not None and ddp.is_main and ((epoch + 1) % cfg.val_every == 0 or epoch + 1 == cfg.epochs):
-            record["val"] = evaluate_retrieval(model, val_set, progress_bar=cfg.progress)
-        epochs_log.append(record)
-        if ddp.is_main:
-            improved = "val" in record and _better(record["val"], best)
-            if improved:
-                best = {"epoch": epoch, "step": global_step, **record["val"]}
-            metrics = _metrics(epochs_log, best)
-            log_file.write(json.dumps({"kind": "epoch", **record}) + "\n")
-            log_file.flush()
-            payload = checkpoint_payload(*position, metrics)
-            save_checkpoint(last_path, payload)
-            if improved:
-                save_checkpoint(best_path, payload)
-            plot_loss_curve(steps, epochs_log, run_dir / "loss_curve.png")
-            if "val" in record:
-                v = record["val"]
-                epoch_bar.set_postfix(r1=f"{v['recall@1']:.2f}", r5=f"{v['recall@5']:.2f}",
-                                      chance5=f"{v['chance@5']:.2f}")
-        saved_step = global_step
-        if ddp.enabled:
-            dist.barrier()
+    state = RunState(cfg=cfg, ddp=ddp, run_dir=run_dir, model_config=model_config, model=model, net=net,
+                     optimizer=optimizer, dataset=dataset, val_set=val_set, commands=commands, steps=steps,
+                     epochs_log=epochs_log, best=best, start_epoch=position[0], start_batch=position[1],
+                     global_step=position[2], batches_per_epoch=math.ceil(per_replica / cfg.batch_size),
+                     per_replica=per_replica, epoch=position[0], epoch_batch=position[1],
+                     saved_step=position[2])
+    open_run_folder(state, fresh=ckpt is None)
+    state.epoch_bar = progress(range(state.start_epoch, cfg.epochs), desc="epochs",
+                               disable=not (cfg.progress and ddp.is_main))
+    return state
 
-    # ---- end of run (finished, or stopped by --max-steps)
+
+def open_run_folder(state: RunState, fresh: bool) -> None:
+    """Write ``config.json`` and the log so far (the main rank); a fresh run clears an old one's files."""
+    state.run_dir.mkdir(parents=True, exist_ok=True)
+    if not state.ddp.is_main:
+        return
+    log_path = state.run_dir / "log.jsonl"
+    if fresh:   # nothing of an overwritten run may survive
+        for name in ("last.pt", "best.pt", "metrics.json", "replicas.json", "loss_curve.png"):
+            (state.run_dir / name).unlink(missing_ok=True)
+    write_json_atomic(state.run_dir / "config.json",
+                      {"train": dataclasses.asdict(state.cfg), "model": state.model_config.to_dict(),
+                       "command": state.commands[0], "commands": state.commands,
+                       "world_size": state.ddp.world_size, "versions": _versions()})
+    # the log restarts from the checkpoint's history, so it never holds steps that were undone
+    write_text_atomic(log_path, "".join(json.dumps(r) + "\n" for r in _log_records(state.steps, state.epochs_log)))
+    state.log_file = open(log_path, "a")
+
+
+def epoch_loader(state: RunState, epoch: int) -> DataLoader:
+    """Step 2: the epoch's batches, from (seed, epoch), starting where a resumed epoch stopped."""
+    cfg, ddp, dataset = state.cfg, state.ddp, state.dataset
+    first_batch = state.start_batch if epoch == state.start_epoch else 0
+    if hasattr(dataset, "set_epoch"):
+        dataset.set_epoch(epoch)
+    sampler = ResumableDistributedSampler(dataset, ddp.world_size, ddp.rank, cfg.seed,
+                                          start=first_batch * cfg.batch_size, per_replica=state.per_replica)
+    sampler.set_epoch(epoch)
+    loader = DataLoader(dataset, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.num_workers,
+                        pin_memory=ddp.device.type == "cuda",
+                        generator=torch.Generator().manual_seed(derive_seed(cfg.seed, "loader", epoch, ddp.rank)),
+                        worker_init_fn=_worker_init if cfg.num_workers else None)
+    state.model.train()
+    state.batch_bar = progress(total=state.batches_per_epoch, initial=first_batch,
+                               desc=f"epoch {epoch + 1}/{cfg.epochs}", leave=False,
+                               disable=not (cfg.progress and ddp.is_main))
+    state.epoch_batch = first_batch
+    state.t_prev = time.perf_counter()
+    return loader
+
+
+def train_step(state: RunState, epoch: int, batch: dict) -> dict:
+    """Step 3: one optimiser step on a batch of triplets; returns its log record."""
+    cfg, ddp = state.cfg, state.ddp
+    t_data = time.perf_counter()
+    # everything random in the step comes from (seed, step, rank): resume is bitwise exact
+    torch.manual_seed(_batch_step_seed(cfg.seed, "dropout", state.global_step, ddp.rank))
+    aug = torch.Generator(device="cpu").manual_seed(_batch_step_seed(cfg.seed, "augment", state.global_step, ddp.rank))
+    anchor = batch["anchor"]
+    positive, negative = batch["positive"].float(), batch["negative"].float()
+    if cfg.augment:
+        positive, negative = augment_volumes(positive, aug), augment_volumes(negative, aug)
+    anchor = anchor.to(ddp.device, non_blocking=True)
+    positive = positive.to(ddp.device, non_blocking=True)
+    negative = negative.to(ddp.device, non_blocking=True)
+    p, q_pos, q_neg = state.net(anchor, positive, negative)
+    loss, d_pos, d_neg = network.triplet_loss(
+        p, q_pos, q_neg, alpha=cfg.alpha, hard_negatives=cfg.hard_negatives,
+        volume_id=batch.get("volume_id"), neg_volume_id=batch.get("neg_volume_id"),
+        all_negatives=cfg.all_negatives)
+    state.optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    state.optimizer.step()
+    loss_value = float(loss.detach())
+    if not math.isfinite(loss_value):
+        raise ConfigError(f"the loss became {loss_value} at step {state.global_step}; lower the learning rate")
+    state.global_step += 1
+    state.epoch, state.epoch_batch = epoch, state.epoch_batch + 1
+    t_end = time.perf_counter()
+    wait, total = t_data - state.t_prev, t_end - state.t_prev
+    state.t_prev = t_end
+    state.wait_total += wait
+    state.step_total += total
+    state.triplets_here += len(anchor) * ddp.world_size
+    record = {"step": state.global_step, "epoch": epoch, "loss": loss_value, "d_pos": float(d_pos.detach().mean()),
+              "d_neg": float(d_neg.detach().mean()), "data_s": wait, "step_s": total, "batch": len(anchor)}
+    for c in STEP_COLUMNS:
+        state.steps[c].append(record[c])
+    if state.log_file:
+        state.log_file.write(json.dumps({"kind": "step", **record}) + "\n")
+    state.batch_bar.update(1)
+    state.batch_bar.set_postfix(loss=f"{loss_value:.3f}", wait=f"{state.data_wait_share:.0%}")
+    return record
+
+
+def save_last(state: RunState) -> None:
+    """The mid-epoch checkpoint (every ``checkpoint_every`` steps)."""
+    if state.ddp.is_main:
+        state.log_file.flush()
+        save_checkpoint(state.last_path, state.checkpoint_payload())
+    state.saved_step = state.global_step
+
+
+def end_epoch(state: RunState, epoch: int) -> dict:
+    """Step 4: validation, the epoch's log record, checkpoints and the loss curve."""
+    cfg, ddp, steps = state.cfg, state.ddp, state.steps
+    state.epoch, state.epoch_batch = epoch + 1, 0
+    # from the history, so that a resumed epoch reports the same mean as an uninterrupted one
+    epoch_losses = [l for l, e in zip(steps["loss"], steps["epoch"]) if e == epoch]
+    record = {"epoch": epoch, "step": state.global_step,
+              "train_loss": float(np.mean(epoch_losses)) if epoch_losses else float("nan"),
+              "data_wait_share": state.data_wait_share}
+    if state.val_set is not None and ddp.is_main and ((epoch + 1) % cfg.val_every == 0 or epoch + 1 == cfg.epochs):
+        record["val"] = evaluate_retrieval(state.model, state.val_set, progress_bar=cfg.progress)
+    state.epochs_log.append(record)
     if ddp.is_main:
-        if global_step != saved_step:
-            save_checkpoint(last_path, checkpoint_payload(*position, _metrics(epochs_log, best)))
-        plot_loss_curve(steps, epochs_log, run_dir / "loss_curve.png")
-        write_json_atomic(run_dir / "metrics.json", {**_metrics(epochs_log, best), "step": global_step,
-                                                     "data_wait_share": wait_total / max(step_total, 1e-9),
-                                                     "triplets_per_second": triplets_here / max(step_total, 1e-9)})
-        log_file.close()
+        improved = "val" in record and _better(record["val"], state.best)
+        if improved:
+            state.best = {"epoch": epoch, "step": state.global_step, **record["val"]}
+        state.log_file.write(json.dumps({"kind": "epoch", **record}) + "\n")
+        state.log_file.flush()
+        payload = state.checkpoint_payload()
+        save_checkpoint(state.last_path, payload)
+        if improved:
+            save_checkpoint(state.best_path, payload)
+        plot_loss_curve(steps, state.epochs_log, state.run_dir / "loss_curve.png")
+        if "val" in record:
+            v = record["val"]
+            state.epoch_bar.set_postfix(r1=f"{v['recall@1']:.2f}", r5=f"{v['recall@5']:.2f}",
+                                        chance5=f"{v['chance@5']:.2f}")
+    state.saved_step = state.global_step
+    if ddp.enabled:
+        dist.barrier()
+    return record
+
+
+def finish_run(state: RunState) -> TrainResult:
+    """Step 5 (finished, or stopped by --max-steps): the last checkpoint, metrics, replica check."""
+    ddp = state.ddp
+    if ddp.is_main:
+        if state.global_step != state.saved_step:
+            save_checkpoint(state.last_path, state.checkpoint_payload())
+        plot_loss_curve(state.steps, state.epochs_log, state.run_dir / "loss_curve.png")
+        write_json_atomic(state.run_dir / "metrics.json",
+                          {**state.metrics(), "step": state.global_step, "data_wait_share": state.data_wait_share,
+                           "triplets_per_second": state.triplets_per_second})
+        state.log_file.close()
     if ddp.enabled:
         hashes = [None] * ddp.world_size
-        dist.all_gather_object(hashes, parameter_hash(model))
+        dist.all_gather_object(hashes, parameter_hash(state.model))
         if ddp.is_main:
-            write_json_atomic(run_dir / "replicas.json", {"world_size": ddp.world_size, "step": global_step,
-                                                          "parameter_sha256": hashes,
-                                                          "identical": len(set(hashes)) == 1})
+            write_json_atomic(state.run_dir / "replicas.json",
+                              {"world_size": ddp.world_size, "step": state.global_step,
+                               "parameter_sha256": hashes, "identical": len(set(hashes)) == 1})
             if len(set(hashes)) != 1:
                 warnings.warn(f"data-parallel replicas diverged: {hashes}", MMNWarning)
         dist.barrier()
-    return TrainResult(run_dir=run_dir, model=model, model_config=model_config, config=cfg, steps=steps,
-                       epochs=epochs_log, metrics=_metrics(epochs_log, best),
-                       last_checkpoint=last_path if last_path.exists() else None,
-                       best_checkpoint=best_path if best_path.exists() else None,
-                       data_wait_share=wait_total / max(step_total, 1e-9),
-                       triplets_per_second=triplets_here / max(step_total, 1e-9))
+    return TrainResult(run_dir=state.run_dir, model=state.model, model_config=state.model_config,
+                       config=state.cfg, steps=state.steps, epochs=state.epochs_log, metrics=state.metrics(),
+                       last_checkpoint=state.last_path if state.last_path.exists() else None,
+                       best_checkpoint=state.best_path if state.best_path.exists() else None,
+                       data_wait_share=state.data_wait_share, triplets_per_second=state.triplets_per_second)
 
 
 def _worker_init(worker_id: int) -> None:
@@ -809,16 +935,17 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
 
     epilog = "presets:\n" + "\n".join(
         textwrap.fill(f"{name}: batch {t['batch_size']}, lr {t['lr']:g}, {t['epochs']} epochs. Differs from "
-                      f"the paper: {network.PRESETS[name].differs_from_paper}", 96,
+                      f"the paper: {configs.get('model', name).differs_from_paper}", 96,
                       initial_indent="  ", subsequent_indent="    ")
-        for name, t in TRAIN_PRESETS.items())
+        for name, t in TRAINING_DEFAULTS.items())
     p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0], epilog=epilog,
                                 formatter_class=Formatter)
-    p.add_argument("--data", default="synthetic:2000",
+    p.add_argument("--dataset", dest="data", default="synthetic:2000",
                    help="dataset folder written by 'python -m mmn dataset', or synthetic:N")
-    p.add_argument("--model-preset", default="cpu", choices=sorted(TRAIN_PRESETS), dest="preset",
-                   help="model + training preset (--preset elsewhere names a world preset)")
-    p.add_argument("--preset", dest="preset", choices=sorted(TRAIN_PRESETS),
+    p.add_argument("--data", dest="data", help=argparse.SUPPRESS)   # the flag's name before --dataset
+    p.add_argument("--model-preset", default="cpu", choices=configs.names("train"), dest="preset",
+                   help="model + training preset")
+    p.add_argument("--preset", dest="preset", choices=configs.names("train"),
                    help=argparse.SUPPRESS)      # the flag's name before the rename: recorded commands run
     p.add_argument("--out", default="runs/matchnet", help="run folder (checkpoints, logs, figure)")
     p.add_argument("--descriptor-dim", type=int, default=None, help="D (paper: 64, 128, 256); preset's if omitted")

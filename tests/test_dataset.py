@@ -417,7 +417,7 @@ def test_test_queries(info, world):
 
 
 def test_cli_and_ensure(world, built, capsys):
-    rc = D.main([str(world.path), "--out", str(built.path), "--no-progress"])
+    rc = D.main(["--world", str(world.path), "--out", str(built.path), "--no-progress"])
     assert rc == 0
     out = capsys.readouterr().out
     assert "pairs: train" in out and "precision" in out

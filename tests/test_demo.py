@@ -204,7 +204,7 @@ def test_empty_database_and_image_without_keypoints_through_the_driver(info, tmp
 
 def test_evaluate_cli_writes_results(info, checkpoint, tmp_path, capsys):
     out = tmp_path / "ev"
-    rc = E.main([str(info.root), "--checkpoint", str(checkpoint), "--protocols", "honest,oracle",
+    rc = E.main(["--dataset", str(info.root), "--checkpoint", str(checkpoint), "--protocols", "honest,oracle",
                  "--frame-stride", "24", "--k", "3", "--out", str(out), "--no-progress"])
     assert rc == 0
     res = json.loads((out / "results.json").read_text())
@@ -219,7 +219,7 @@ def test_calibrate_then_vote_through_the_cli(info, checkpoint, tmp_path, capsys)
     from mmn import pose_voting as V
 
     lik_file = tmp_path / "lik.json"
-    assert calibration.main([str(info.root), "--checkpoint", str(checkpoint), "--frame-stride", "4",
+    assert calibration.main(["--dataset", str(info.root), "--checkpoint", str(checkpoint), "--frame-stride", "4",
                    "--out", str(lik_file), "--no-progress"]) == 0
     lik = V.MatchLikelihood.load(lik_file)
     test_run = info.meta["world"]["test_run"]

@@ -307,7 +307,8 @@ def test_report_folder_is_replaced_whole(synthetic_result, tmp_path, monkeypatch
     def fake_files(result, out, examples):   # the real figures are tested above
         (out / "failures.md").write_text("new")
 
-    monkeypatch.setattr(F, "_write_report_files", fake_files)
+    # write_report looks the helper up in its own module, mmn.failures.report
+    monkeypatch.setattr(F.report, "_write_report_files", fake_files)
     rep = tmp_path / "rep"
     rep.mkdir()
     (rep / "failures.md").write_text("old")
@@ -320,7 +321,7 @@ def test_report_folder_is_replaced_whole(synthetic_result, tmp_path, monkeypatch
         (out / "failures.md").write_text("half")
         raise RuntimeError("disk full")
 
-    monkeypatch.setattr(F, "_write_report_files", broken)
+    monkeypatch.setattr(F.report, "_write_report_files", broken)
     with pytest.raises(RuntimeError):
         F.write_report(synthetic_result, rep)
     assert (rep / "failures.md").read_text() == "new"  # the old report survives a failed write

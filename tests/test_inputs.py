@@ -1,4 +1,5 @@
-"""Input resolution shared by every stage (mmn.inputs) and the stage runner (mmn.utils.run_stage)."""
+"""Input resolution shared by every stage (mmn.inputs, mmn.dataset.resolve_dataset) and the stage runner
+(mmn.utils.run_stage)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from mmn import inputs
+from mmn import dataset as D, inputs
 from mmn.errors import ConfigError, MissingFileError
 from mmn.utils import json_default, round_floats, run_stage
 
@@ -17,14 +18,14 @@ from test_retrieval import demo_dataset
 
 def test_resolve_world_and_dataset_from_folders(tmp_path_factory, tmp_path):
     info = demo_dataset(tmp_path_factory)
-    assert inputs.resolve_dataset(info.root).root == info.root              # a dataset folder
+    assert D.resolve_dataset(info.root).root == info.root              # a dataset folder
     assert inputs.resolve_world(info.world_path).path == info.world_path
     with pytest.raises(MissingFileError, match="neither a dataset"):
-        inputs.resolve_dataset(tmp_path)
+        D.resolve_dataset(tmp_path)
     with pytest.raises(MissingFileError, match="not a world folder"):
         inputs.resolve_world(tmp_path)
     with pytest.raises(ConfigError):
-        inputs.resolve_dataset()
+        D.resolve_dataset()
     with pytest.raises(ConfigError):
         inputs.resolve_world()
 

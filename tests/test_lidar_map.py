@@ -215,5 +215,5 @@ def test_cli(exact_map, capsys):
         lm.main(["--help"])
     assert "ground" in capsys.readouterr().out
     w, m = exact_map
-    assert lm.main([str(w.path)]) == 0
+    assert lm.main(["--world", str(w.path)]) == 0
     assert "submaps" in capsys.readouterr().out

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from mmn import localize as L
+from mmn import configs, localize as L
 from mmn.errors import ConfigError
 from mmn.geometry import (invert_se3, rotation_from_axis_angle, rotation_from_rpy,
                           se3_from_xyzrpy, transform_points)
@@ -471,7 +471,7 @@ def test_settings_and_scaled_threshold():
     s = L.get_settings("paper", k=3, reproj_px="scaled")
     assert s.k == 3 and s.reproj_for(np.diag([125.0, 125.0, 1.0])) == pytest.approx(2.5)
     assert L.get_settings({"k": 2}).k == 2
-    assert L.get_settings(None) == L.SETTINGS[L.DEFAULT_SETTINGS]
+    assert L.get_settings(None) == configs.get("localization", L.DEFAULT_SETTINGS)
     assert "sampler" not in s.estimator_options("epnp", K) and s.estimator_options("magsac", K)["sampler"]
     for bad in ("nope", {"k": 0}, {"sampler": "lo"}):
         with pytest.raises((ConfigError, TypeError)):

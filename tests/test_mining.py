@@ -7,6 +7,7 @@ import warnings
 import numpy as np
 import pytest
 
+from mmn import configs
 from mmn import keypoints as K
 from mmn import lidar_map as lm
 from mmn import mining
@@ -196,7 +197,7 @@ def test_volumes_are_centred_gravity_aligned_and_sampled():
 
 
 def test_configurations():
-    paper, authors = mining.CONFS["paper"], mining.CONFS["authors-code"]
+    paper, authors = configs.get("mining", "paper"), configs.get("mining", "authors-code")
     assert (paper.match_radius_px, paper.min_views, paper.suppression_3d_m, paper.suppression_2d_px,
             paper.max_scale, paper.patch_side_px, paper.occlusion) == (3.0, 3, 4.0, 32.0, 4.0, 256.0, True)
     assert (authors.min_views, authors.suppression_2d_px, authors.max_scale,
@@ -205,9 +206,9 @@ def test_configurations():
     assert mining.MiningConfig.from_dict(authors.to_dict()) == authors
     assert paper.digest() != authors.digest()
     with pytest.raises(ConfigError):
-        mining.get_config("nope")
+        configs.get("mining", "nope")
     with pytest.raises(ConfigError):
-        mining.get_config("paper", no_such_field=1)
+        configs.get("mining", "paper", no_such_field=1)
 
 
 # ========================================================================= against the truth
@@ -296,8 +297,8 @@ def test_test_time_data(mined):
 def test_test_database_uses_the_denser_test_iss_radius(world):
     run = world.train_runs[0]
     m = lm.load_map(world.path / "maps" / run)
-    sparse = mining.get_config("paper", test_iss_non_max_radius=None)
-    dense = mining.get_config("paper", test_iss_non_max_radius=0.15)
+    sparse = configs.get("mining", "paper", test_iss_non_max_radius=None)
+    dense = configs.get("mining", "paper", test_iss_non_max_radius=0.15)
     assert mining.test_iss_config(sparse) == sparse.iss
     assert mining.test_iss_config(dense).non_max_radius == 0.15 and dense.iss.non_max_radius == 0.3
     pts = m.load_submap(0).points.astype(np.float64)
@@ -310,13 +311,13 @@ def test_test_database_uses_the_denser_test_iss_radius(world):
     assert b.counts["iss_keypoints"] == test_iss and a.counts["iss_keypoints"] == train_iss
     assert mining.mine_submap(m, 0, dense, show_progress=False).counts["iss_keypoints"] == train_iss
     with pytest.raises(ConfigError):
-        mining.get_config("paper", test_iss_non_max_radius=0.0)
+        configs.get("mining", "paper", test_iss_non_max_radius=0.0)
 
 
 def test_authors_code_configuration_rules(world):
     run = world.train_runs[1]
     m = lm.load_map(world.path / "maps" / run)
-    r = mining.mine_submap(m, 0, mining.get_config("authors-code"), truth=world.truth(run))
+    r = mining.mine_submap(m, 0, configs.get("mining", "authors-code"), truth=world.truth(run))
     assert len(r.pairs) > 0
     assert np.all(r.pairs["scale"] <= 2.5) and np.all(r.keypoints["num_views"] >= 4)
     assert r.counts["projections_occluded"] == 0                          # no occlusion test

@@ -10,7 +10,8 @@ import torch
 
 from mmn import network
 from mmn.errors import CheckpointError, ConfigError, DataFormatError, MissingFileError
-from mmn.network import (PRESETS, TORCHVISION_VGG16_INDEX, MatchNet, ModelConfig, euclidean_distance,
+from mmn import configs
+from mmn.network import (TORCHVISION_VGG16_INDEX, MatchNet, ModelConfig, euclidean_distance,
                          fill_zero_padding, hardest_negative_distances, load_vgg16_weights,
                          parameter_counts, shape_trace, soft_margin_triplet_loss, triplet_loss)
 
@@ -132,7 +133,7 @@ def test_triplet_loss_hard_negatives_need_ids_and_are_never_easier():
 # ------------------------------------------------------------------------------------------ models
 @pytest.mark.parametrize("preset", ["tiny", "cpu", "paper"])
 def test_shapes_through_both_branches(preset):
-    cfg = PRESETS[preset]
+    cfg = configs.get("model", preset)
     model = MatchNet(cfg).eval()
     with torch.no_grad():
         p, q_pos, q_neg = model(_patches(2), _volumes(2, cfg.num_points), _volumes(2, cfg.num_points, 1))
@@ -160,7 +161,7 @@ def test_shapes_through_both_branches(preset):
 
 
 def test_paper_preset_is_the_authors_architecture():
-    cfg = PRESETS["paper"]
+    cfg = configs.get("model", "paper")
     assert (cfg.patch_size, cfg.num_points, cfg.image_width, cfg.point_width, cfg.descriptor_dim) == (128, 1024, 1, 1, 128)
     assert cfg.input_tnet and cfg.feature_tnet and not cfg.batch_norm and cfg.input_norm == "caffe"
     assert cfg.dropout == pytest.approx(0.3)
@@ -176,12 +177,12 @@ def test_paper_preset_is_the_authors_architecture():
     trunk = (3 * 64 + 64) + (64 * 64 + 64) + (64 * 64 + 64) + (64 * 128 + 128) + (128 * 1024 + 1024)
     assert counts["point_branch"]["mlp 64-64"] + counts["point_branch"]["mlp 64-128-1024"] == trunk
     assert counts["total"]["total"] == sum(p.numel() for p in model.parameters())
-    for name, preset in PRESETS.items():
-        assert preset.differs_from_paper, name
+    for name in configs.names("model"):
+        assert configs.get("model", name).differs_from_paper, name
 
 
 def test_the_two_3d_branches_share_weights():
-    cfg = PRESETS["tiny"]
+    cfg = configs.get("model", "tiny")
     model = MatchNet(cfg).eval()
     point_modules = [m for m in model.modules() if isinstance(m, network.PointBranch)]
     assert len(point_modules) == 1 and point_modules[0] is model.point_branch
@@ -198,7 +199,7 @@ def test_the_two_3d_branches_share_weights():
 
 
 def test_repeat_padding_leaves_the_descriptor_of_the_real_points():
-    cfg = PRESETS["tiny"].replace(batch_norm=False)
+    cfg = configs.get("model", "tiny").replace(batch_norm=False)
     model = MatchNet(cfg).eval()
     with torch.no_grad():   # trained biases (at init they are 0, and a point at the origin is inert)
         g = torch.Generator().manual_seed(5)
@@ -228,7 +229,7 @@ def test_repeat_padding_leaves_the_descriptor_of_the_real_points():
 
 
 def test_preprocess_caffe_and_torchvision_conventions():
-    model = MatchNet(PRESETS["paper"])
+    model = MatchNet(configs.get("model", "paper"))
     patch = torch.zeros(1, 3, 128, 128, dtype=torch.uint8)
     patch[0, 0], patch[0, 1], patch[0, 2] = 200, 100, 50   # R, G, B
     x = model.image_branch.preprocess(patch)
@@ -240,7 +241,7 @@ def test_preprocess_caffe_and_torchvision_conventions():
     expected = [(200 / 255 - 0.485) / 0.229, (100 / 255 - 0.456) / 0.224, (50 / 255 - 0.406) / 0.225]
     assert x[0, :, 5, 5].tolist() == pytest.approx(expected, abs=1e-5)
     # resizing: a constant patch stays constant (bicubic, antialiased), the size follows the config
-    small = MatchNet(PRESETS["cpu"]).image_branch.preprocess(patch)
+    small = MatchNet(configs.get("model", "cpu")).image_branch.preprocess(patch)
     assert small.shape == (1, 3, 64, 64)
     assert small[0, :, 10, 10].tolist() == pytest.approx([50 - 103.939, 100 - 116.779, 200 - 123.68], abs=1e-3)
     with pytest.raises(DataFormatError):
@@ -250,7 +251,7 @@ def test_preprocess_caffe_and_torchvision_conventions():
 
 
 def test_embed_is_batched_eval_and_restores_the_mode():
-    cfg = PRESETS["tiny"]
+    cfg = configs.get("model", "tiny")
     model = MatchNet(cfg).train()
     patches = _patches(5).numpy()
     vols = _volumes(5, cfg.num_points).numpy()
@@ -266,7 +267,7 @@ def test_embed_is_batched_eval_and_restores_the_mode():
 def test_embed_patches_folds_batch_norm_without_changing_the_descriptors():
     """embed_patches runs a copy with each conv's batch norm folded in: the descriptors equal the
     branch's own eval-mode output, and the model (its batch norms, its statistics) is untouched."""
-    cfg = PRESETS["cpu"]
+    cfg = configs.get("model", "cpu")
     torch.manual_seed(0)
     model = MatchNet(cfg)
     g = torch.Generator().manual_seed(1)
@@ -293,10 +294,10 @@ def test_config_validation():
     with pytest.raises(ConfigError):
         ModelConfig(input_norm="imagenet")
     with pytest.raises(ConfigError):
-        network.get_preset("huge")
+        configs.get("model", "huge")
     with pytest.raises(ConfigError):
         ModelConfig.from_dict({"descriptor_dim": 64, "colour": True})
-    cfg = network.get_preset("cpu", descriptor_dim=256)
+    cfg = configs.get("model", "cpu", descriptor_dim=256)
     assert cfg.descriptor_dim == 256 and ModelConfig.from_dict(cfg.to_dict()) == cfg
     assert MatchNet(cfg).image_branch.fc2.out_features == 256
 
@@ -324,7 +325,7 @@ def test_load_vgg16_weights_from_a_torchvision_state_dict(tmp_path):
     state = _torchvision_vgg16_state()
     path = tmp_path / "vgg16.pth"
     torch.save(state, path)
-    model = MatchNet(PRESETS["paper"])
+    model = MatchNet(configs.get("model", "paper"))
     before_fc = model.image_branch.fc1.weight.clone()
     load_vgg16_weights(model, path)
     for name, index in TORCHVISION_VGG16_INDEX.items():
@@ -336,33 +337,33 @@ def test_load_vgg16_weights_from_a_torchvision_state_dict(tmp_path):
     assert model.config.image_weights == "vgg16.pth"
     # also a {"state_dict": ...} wrapper with DataParallel's "module." prefix
     torch.save({"state_dict": {"module." + k: v for k, v in state.items()}}, tmp_path / "wrapped.pth")
-    load_vgg16_weights(MatchNet(PRESETS["paper"]), tmp_path / "wrapped.pth")
+    load_vgg16_weights(MatchNet(configs.get("model", "paper")), tmp_path / "wrapped.pth")
 
 
 def test_load_vgg16_weights_errors(tmp_path):
     with pytest.raises(MissingFileError):
-        load_vgg16_weights(MatchNet(PRESETS["paper"]), tmp_path / "nope.pth")
+        load_vgg16_weights(MatchNet(configs.get("model", "paper")), tmp_path / "nope.pth")
     half = tmp_path / "half.pth"
     torch.save(_torchvision_vgg16_state(width=0.5), half)
     with pytest.raises(CheckpointError, match="image_width"):          # wrong shapes for width 1
-        load_vgg16_weights(MatchNet(PRESETS["paper"]), half)
+        load_vgg16_weights(MatchNet(configs.get("model", "paper")), half)
     full = tmp_path / "full.pth"
     torch.save(_torchvision_vgg16_state(), full)
     with pytest.raises(CheckpointError, match="image_width=1"):       # a width-0.5 model
-        load_vgg16_weights(MatchNet(PRESETS["paper"].replace(image_width=0.5)), full)
+        load_vgg16_weights(MatchNet(configs.get("model", "paper").replace(image_width=0.5)), full)
     with pytest.raises(CheckpointError, match="batch norm"):
-        load_vgg16_weights(MatchNet(PRESETS["paper"].replace(batch_norm=True)), full)
+        load_vgg16_weights(MatchNet(configs.get("model", "paper").replace(batch_norm=True)), full)
     partial = {k: v for k, v in _torchvision_vgg16_state().items() if not k.startswith("features.21.")}
     torch.save(partial, tmp_path / "partial.pth")
     with pytest.raises(CheckpointError, match="missing"):
-        load_vgg16_weights(MatchNet(PRESETS["paper"]), tmp_path / "partial.pth")
+        load_vgg16_weights(MatchNet(configs.get("model", "paper")), tmp_path / "partial.pth")
     # weights_only=True refuses arbitrary pickled objects
     torch.save({"features.0.weight": _Unsafe()}, tmp_path / "unsafe.pth")
     with pytest.raises(CheckpointError):
-        load_vgg16_weights(MatchNet(PRESETS["paper"]), tmp_path / "unsafe.pth")
+        load_vgg16_weights(MatchNet(configs.get("model", "paper")), tmp_path / "unsafe.pth")
     (tmp_path / "garbage.pth").write_bytes(b"not a torch file")
     with pytest.raises(CheckpointError):
-        load_vgg16_weights(MatchNet(PRESETS["paper"]), tmp_path / "garbage.pth")
+        load_vgg16_weights(MatchNet(configs.get("model", "paper")), tmp_path / "garbage.pth")
 
 
 class _Unsafe:
@@ -370,14 +371,14 @@ class _Unsafe:
 
 
 def test_network_cli_prints_the_architecture(capsys):
-    assert network.main(["--preset", "tiny"]) == 0
+    assert network.main(["--model-preset", "tiny"]) == 0
     out = capsys.readouterr().out
     assert "conv4_3" in out and "max pool" in out and "differs from the paper" in out
 
 
 def test_architecture_table_follows_a_real_forward_pass():
     for preset in ("tiny", "cpu"):
-        model = MatchNet(PRESETS[preset])
+        model = MatchNet(configs.get("model", preset))
         rows = network.architecture_table(model)
         trace = shape_trace(model, batch_size=1)
         assert [(r["layer"], (1, *r["shape"])) for r in rows if r["branch"] == "image"] == trace["image_branch"]

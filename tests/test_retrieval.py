@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from mmn import configs
 from mmn import dataset as D
 from mmn import evaluation as E
 from mmn import network
@@ -39,7 +40,7 @@ def demo_dataset(tmp_path_factory) -> D.DatasetInfo:
 
 def untrained_model(dim: int = 32, seed: int = 0):
     torch.manual_seed(seed)
-    return network.build_model(network.get_preset("tiny", descriptor_dim=dim)).eval()
+    return network.build_model(configs.get("model", "tiny", descriptor_dim=dim)).eval()
 
 
 @pytest.fixture(scope="session")

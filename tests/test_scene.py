@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from mmn import classes
+from mmn import classes, configs
 from mmn.errors import ConfigError, DataFormatError, MissingFileError
 from mmn.scene import MATERIALS, CityConfig, Scene, build_city
 
@@ -16,7 +16,7 @@ FACADE = (C["wall"], C["window"], C["window_frame"], C["door"], C["ledge"], C["r
 
 @pytest.fixture(scope="session")
 def city():
-    return build_city(CityConfig.preset("tiny"), seed=3)
+    return build_city(configs.get("city", "tiny"), seed=3)
 
 
 @pytest.fixture(scope="session")
@@ -48,15 +48,15 @@ def luminance(rgb):
 
 # ------------------------------------------------------------------------------------ determinism
 def test_same_seed_same_city_bitwise(city, summer):
-    again = build_city(CityConfig.preset("tiny"), seed=3).scene(0, 0.0, 11)
+    again = build_city(configs.get("city", "tiny"), seed=3).scene(0, 0.0, 11)
     for name in Scene.ARRAYS:
         a, b = getattr(summer, name), getattr(again, name)
         assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes(), name
-    np.testing.assert_array_equal(city.route_xy, build_city(CityConfig.preset("tiny"), 3).route_xy)
+    np.testing.assert_array_equal(city.route_xy, build_city(configs.get("city", "tiny"), 3).route_xy)
 
 
 def test_other_seed_other_city(city):
-    other = build_city(CityConfig.preset("tiny"), seed=4)
+    other = build_city(configs.get("city", "tiny"), seed=4)
     assert other.route_xy.shape != city.route_xy.shape or not np.allclose(other.route_xy, city.route_xy)
 
 
@@ -135,13 +135,13 @@ def test_route_is_dense_simple_and_as_long_as_configured(city):
 
 
 def test_larger_preset_has_a_gently_curving_street():
-    cfg = CityConfig.preset("small")
+    cfg = configs.get("city", "small")
     assert cfg.curved_street and cfg.route_length_m == 1000
-    assert CityConfig.preset("full").route_length_m == 5000
+    assert configs.get("city", "full").route_length_m == 5000
     with pytest.raises(ConfigError):
-        CityConfig.preset("huge")
+        configs.get("city", "huge")
     with pytest.raises(ConfigError):
-        CityConfig(road_width_m=(10.0, 7.0)).validated()
+        CityConfig(road_width_m=(10.0, 7.0))
 
 
 def test_ground_down_matches_the_mesh(city, summer, rs):

@@ -16,7 +16,8 @@ import torch
 from mmn import network, train as T
 from mmn import checkpoint as C, synthetic_triplets as ST
 from mmn.errors import CheckpointError, ConfigError, MissingFileError
-from mmn.network import PRESETS, MatchNet
+from mmn import configs
+from mmn.network import MatchNet
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -141,16 +142,16 @@ def test_run_folder_and_checkpoint_round_trip(base_run):
 
 def test_loading_into_another_architecture_raises(base_run, tmp_path):
     last = base_run.run_dir / "last.pt"
-    other_d = MatchNet(PRESETS["tiny"].replace(descriptor_dim=128))
+    other_d = MatchNet(configs.get("model", "tiny").replace(descriptor_dim=128))
     with pytest.raises(CheckpointError, match="descriptor_dim"):
         C.load_model_state(other_d, last)
     with pytest.raises(CheckpointError, match="point_width"):
-        C.load_model_state(MatchNet(PRESETS["cpu"]), last)
+        C.load_model_state(MatchNet(configs.get("model", "cpu")), last)
     # same declared config but tampered weights: strict loading names the mismatch
     ckpt = C.read_checkpoint(last)
     ckpt["model_state"]["image_branch.fc2.weight"] = torch.zeros(3, 3)
     with pytest.raises(CheckpointError, match="fc2"):
-        C.load_model_state(MatchNet(PRESETS["tiny"]), ckpt)
+        C.load_model_state(MatchNet(configs.get("model", "tiny")), ckpt)
     with pytest.raises(MissingFileError):
         C.load_checkpoint(tmp_path / "none.pt")
     (tmp_path / "junk.pt").write_bytes(b"\x00" * 100)
@@ -281,7 +282,7 @@ def test_overwrite_starts_afresh(base_run, tmp_path):
 
 def test_hard_negatives_and_cli(tmp_path, capsys):
     out = tmp_path / "cli"
-    rc = T.main(["--data", "synthetic:24", "--model-preset", "tiny", "--out", str(out), "--batch-size", "8",
+    rc = T.main(["--dataset", "synthetic:24", "--model-preset", "tiny", "--out", str(out), "--batch-size", "8",
                  "--max-steps", "2", "--hard-negatives", "--val-every", "0", "--no-progress"])
     assert rc == 0
     assert "done: 2 steps" in capsys.readouterr().out
@@ -308,14 +309,14 @@ def test_vgg_weights_are_used_and_recorded(tmp_path):
         state[f"features.{index}.bias"] = torch.zeros(c_out)
     path = tmp_path / "vgg16.pth"
     torch.save(state, path)
-    small = PRESETS["paper"].replace(patch_size=32, num_points=32, input_tnet=False, feature_tnet=False)
-    old = network.PRESETS["paper"]
-    network.PRESETS["paper"] = small           # the paper's VGG widths at a size CI can afford
+    small = configs.get("model", "paper").replace(patch_size=32, num_points=32, input_tnet=False, feature_tnet=False)
+    old = configs.get("model", "paper")
+    configs.register("model", "paper", small)  # the paper's VGG widths at a size CI can afford
     try:
         res = T.train(_config(tmp_path / "vgg", preset="paper", vgg_weights=str(path), max_steps=1, batch_size=2),
                       dataset=_data(8, num_points=32), val_set=False)
     finally:
-        network.PRESETS["paper"] = old
+        configs.register("model", "paper", old)
     model, ckpt = C.load_checkpoint(tmp_path / "vgg" / "last.pt")
     assert ckpt["model_config"]["input_norm"] == "torchvision" == model.image_branch.input_norm
     assert ckpt["model_config"]["image_weights"] == "vgg16.pth"
@@ -356,7 +357,7 @@ def test_two_process_data_parallel_replicas_stay_identical(tmp_path):
     assert C.parameter_hash(model) == rep["parameter_sha256"][0]
     assert ckpt["world_size"] == 2
     torch.manual_seed(T.derive_seed(0, "init"))
-    init = MatchNet(PRESETS["tiny"])
+    init = MatchNet(configs.get("model", "tiny"))
     assert C.parameter_hash(init) != rep["parameter_sha256"][0]      # the replicas did train
     # 4 steps x 2 ranks x 4 triplets: the log holds rank 0's steps only
     steps = [json.loads(l) for l in (out / "log.jsonl").read_text().splitlines()]
@@ -374,11 +375,11 @@ def test_tiny_preset_learns_on_the_tiny_worlds_pairs(tiny_world_dataset, tmp_pat
     """
     from mmn.dataset import RetrievalSet, TripletDataset
 
-    num_points = PRESETS["tiny"].num_points
+    num_points = configs.get("model", "tiny").num_points
     train_set = TripletDataset(tiny_world_dataset, split="train", num_points=num_points, seed=0)
     pairs = RetrievalSet(tiny_world_dataset, split="train", num_points=num_points, seed=0)
     torch.manual_seed(T.derive_seed(0, "init"))
-    before = T.evaluate_retrieval(MatchNet(PRESETS["tiny"]), pairs)
+    before = T.evaluate_retrieval(MatchNet(configs.get("model", "tiny")), pairs)
     res = T.train(_config(tmp_path / "tiny-world", batch_size=32, epochs=100, max_steps=200, augment=False,
                           hard_negatives=True, val_every=0), dataset=train_set, val_set=False)
     after = T.evaluate_retrieval(res.model, pairs)
@@ -391,7 +392,7 @@ def test_tiny_preset_learns_on_the_tiny_worlds_pairs(tiny_world_dataset, tmp_pat
 
 
 def test_validation_triplets_and_distances_on_the_tiny_world(tiny_world_dataset):
-    num_points = PRESETS["tiny"].num_points
+    num_points = configs.get("model", "tiny").num_points
     val = T.validation_triplets(tiny_world_dataset, num_points=num_points)
     assert val.split == "val" and len(val) > 0
     t = val.volumes_table
@@ -399,7 +400,7 @@ def test_validation_triplets_and_distances_on_the_tiny_world(tiny_world_dataset)
         v, n = int(val.pair_volume[i]), val.negative(i)
         assert n != v and np.linalg.norm(t.position[n] - t.position[v]) > val.false_negative_radius_m
     torch.manual_seed(0)
-    model = MatchNet(PRESETS["tiny"])
+    model = MatchNet(configs.get("model", "tiny"))
     d_pos, d_neg = T.sample_distances(model, val, n=40, seed=1)
     assert d_pos.shape == d_neg.shape == (min(40, len(val)),)
     assert ((d_pos >= 0) & (d_pos <= 2 + 1e-5) & (d_neg >= 0) & (d_neg <= 2 + 1e-5)).all()  # unit vectors

@@ -16,7 +16,7 @@ import pytest
 
 from mmn.errors import MMNWarning
 
-from mmn import classes, world as W
+from mmn import classes, configs, world as W
 from mmn.cli import main as mmn_cli
 from mmn.errors import ConfigError, DataFormatError, MissingFileError
 from mmn.geometry import invert_se3, transform_points
@@ -340,9 +340,9 @@ def test_refuses_other_settings_and_foreign_folders(short_world, tmp_path):
         W.generate_world(foreign, preset="tiny", workers=1, overwrite=True, show_progress=False)
     assert (foreign / "notes.txt").exists()
     with pytest.raises(ConfigError):
-        W.WorldConfig.preset_config("huge")
+        configs.get("world", "huge")
     with pytest.raises(ConfigError):
-        W.WorldConfig.preset_config("tiny", camera_sise=3)
+        configs.get("world", "tiny", camera_sise=3)
     with pytest.raises(MissingFileError):
         W.World(tmp_path / "nowhere")
     with pytest.raises(MissingFileError):
@@ -381,13 +381,13 @@ def test_rig_geometry():
 
 
 def test_sky_depends_on_direction_only():
-    cond = W.plan_conditions(W.WorldConfig.preset_config("tiny"), 0)[0]
+    cond = W.plan_conditions(configs.get("world", "tiny"), 0)[0]
     light = W.Lighting.from_conditions(cond)
     d = W._unit(np.random.default_rng(1).normal(size=(500, 3)))
     a = W.sky_radiance(d, light)
     assert np.isfinite(a).all() and (a >= 0).all()
     np.testing.assert_array_equal(a, W.sky_radiance(d.copy(), light))
-    dusk = [c for c in W.plan_conditions(W.WorldConfig.preset_config("small"), 0)
+    dusk = [c for c in W.plan_conditions(configs.get("world", "small"), 0)
             if c.name == "dusk"][0]
     assert 1 < dusk.sun_elevation_deg < 6
     ld = W.Lighting.from_conditions(dusk)
@@ -396,7 +396,7 @@ def test_sky_depends_on_direction_only():
 
 
 def test_trajectory_is_smooth_and_in_lane():
-    cfg = W.WorldConfig.preset_config("tiny")
+    cfg = configs.get("world", "tiny")
     city = W._build_city(cfg, 0)
     cond = W.plan_conditions(cfg, 0)[0]
     traj = W.plan_trajectory(city, cfg, cond, 0, 0)
@@ -425,7 +425,7 @@ def test_cli_help_and_summary(tmp_path, capsys):
     assert "--no-ins-error" in capsys.readouterr().out
     (tmp_path / "cli").mkdir()
     (tmp_path / "cli" / "README.md").write_text("how this world was made")   # allowed, and kept
-    rc = W.main(["--preset", "fixture", "--seed", "1", "--out", str(tmp_path / "cli"),
+    rc = W.main(["--world-preset", "fixture", "--seed", "1", "--out", str(tmp_path / "cli"),
                  "--route-length", "20", "--camera-size", "32", "--workers", "1", "--no-progress"])
     assert rc == 0
     out = capsys.readouterr().out
@@ -516,7 +516,7 @@ def test_last_bit_differences_change_no_portable_file(regenerated_fixture, tmp_p
         return scene
 
     monkeypatch.setattr(W.Trajectory, "poses", perturbed_poses)
-    monkeypatch.setattr(W, "crop_scene", perturbed_crop)
+    monkeypatch.setattr(W.generation, "crop_scene", perturbed_crop)   # where generate_world looks
     again = _regenerate_fixture(tmp_path / "perturbed")
     report = compare_worlds(FIXTURE, again.path)
     assert report.ok, report.table()

@@ -1,0 +1,64 @@
+"""Camera localisation from 2D-3D matches: PnP inside RANSAC, evaluation protocols, pose errors, metrics.
+
+The paper's last stage (Sec. III-D and V): every SIFT patch of a query image is matched to its top-K
+nearest ISS volumes of the submap, and the camera pose is solved from these putative 2D-3D
+correspondences by PnP inside RANSAC. The evaluation loop over a dataset is
+:func:`mmn.evaluation.evaluate` (notebook 06, ``python -m mmn evaluate``). The parts:
+
+* :mod:`~mmn.localize.accuracy` pose errors (translation, geodesic, Euler-norm) and the gates.
+* :mod:`~mmn.localize.estimators` :func:`estimate_pose` (EPnP, MAGSAC++, vote); PnP frames.
+* :mod:`~mmn.localize.protocols` honest/paper/oracle/random matches; :class:`FrameRecord`.
+* :mod:`~mmn.localize.summary` records into metrics, Fig. 8 curves, a Table I-style table.
+* :mod:`~mmn.localize.settings` the no-ground-truth choices (:class:`LocalizationSettings`).
+* :mod:`~mmn.localize.sift_map` the traditional SIFT-map baseline.
+* :mod:`~mmn.localize.queries` a dataset's test query through every protocol; vote context.
+* :mod:`~mmn.localize.synthetic` synthetic frames with a known pose (tests, benchmarks, 06).
+"""
+
+from ..retrieval import top_k
+from ..robotcar import G_CAMERA_IMAGE
+from .accuracy import (AUTHORS_EULER_GATE_RAD, euler_norm_error, GATES, PAPER_GATE, pose_errors,
+                          rotation_error_deg, translation_error, within_gate)
+from .estimators import (camera_pose_from_pnp, estimate_pose, estimator_config, ESTIMATORS,
+                         FAILURES, MIN_CORRESPONDENCES, pnp_pose_from_camera, PoseResult,
+                         PRIOR_ESTIMATORS, ransac_iterations_needed, reprojection_residuals,
+                         vote_config)
+from .protocols import (ALL_PROTOCOLS, build_correspondences, Correspondences, FrameRecord,
+                        HONEST_PROTOCOLS, localize_frame, localize_query, mutual_mask,
+                        ORACLE_PROTOCOLS, PROTOCOL_LABELS, PROTOCOLS, random_descriptors,
+                        random_topk)
+from .summary import (format_table, group_records, plot_success_curves, success_curve, summarize,
+                      TABLE_COLUMNS)
+from .settings import DEFAULT_SETTINGS, get_settings, LocalizationSettings
+from .sift_map import build_sift_map, query_sift_descriptors, sift_map_topk, SiftMap, SiftMapConfig
+from .queries import localize_test_query, rig_camera_height, submap_ground, VoteContext
+from .synthetic import (synthetic_camera_pose, synthetic_correspondences, SYNTHETIC_IMAGE_SIZE,
+                        SYNTHETIC_K, synthetic_query, synthetic_visible_points, SyntheticQuery)
+
+__all__ = [
+    # accuracy
+    "PAPER_GATE", "GATES", "AUTHORS_EULER_GATE_RAD", "translation_error", "rotation_error_deg",
+    "euler_norm_error", "pose_errors", "within_gate",
+    # estimators
+    "ESTIMATORS", "PRIOR_ESTIMATORS", "MIN_CORRESPONDENCES", "FAILURES", "camera_pose_from_pnp",
+    "pnp_pose_from_camera", "reprojection_residuals", "ransac_iterations_needed", "PoseResult",
+    "estimator_config", "vote_config", "estimate_pose",
+    # protocols
+    "PROTOCOLS", "ALL_PROTOCOLS", "HONEST_PROTOCOLS", "ORACLE_PROTOCOLS", "PROTOCOL_LABELS",
+    "Correspondences", "random_descriptors", "random_topk", "build_correspondences", "FrameRecord",
+    "localize_frame", "localize_query", "mutual_mask",
+    # summary
+    "summarize", "group_records", "success_curve", "plot_success_curves", "TABLE_COLUMNS",
+    "format_table",
+    # settings
+    "LocalizationSettings", "DEFAULT_SETTINGS", "get_settings",
+    # sift_map
+    "SiftMap", "SiftMapConfig", "query_sift_descriptors", "build_sift_map", "sift_map_topk",
+    # queries
+    "localize_test_query", "VoteContext", "submap_ground", "rig_camera_height",
+    # synthetic
+    "SYNTHETIC_K", "SYNTHETIC_IMAGE_SIZE", "synthetic_camera_pose", "synthetic_visible_points",
+    "synthetic_correspondences", "SyntheticQuery", "synthetic_query",
+    # used through this package by the tests (the old module imported them)
+    "G_CAMERA_IMAGE", "top_k",
+]

@@ -1,0 +1,171 @@
+"""One test query of a dataset through every protocol and estimator (:func:`localize_test_query`,
+what :func:`mmn.evaluation.evaluate` runs per frame), and what the ``vote`` estimator needs about a
+test submap: :class:`VoteContext`, :func:`submap_ground`, :func:`rig_camera_height`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from ..errors import ConfigError, DataFormatError
+from ..geometry import rotation_from_axis_angle
+from ..lidar_map import load_map
+from ..pose_voting import (camera_height_above_ground, gravity_in_image, GroundModel, RankVerifier,
+                           VotePrior)
+from ..retrieval import pairwise_sq_distances, top_k
+from ..robotcar import G_CAMERA_IMAGE
+from ..utils import derive_seed, rng
+from .estimators import PRIOR_ESTIMATORS
+from .protocols import (ALL_PROTOCOLS, build_correspondences, FrameRecord, HONEST_PROTOCOLS,
+                        localize_frame, mutual_mask, random_descriptors)
+from .settings import get_settings, LocalizationSettings
+from .sift_map import query_sift_descriptors, sift_map_topk, SiftMap
+
+
+def localize_test_query(query, patch_desc: np.ndarray, volume_desc: np.ndarray, *,
+                        protocols: Sequence[str] = ALL_PROTOCOLS, estimators: Sequence[str] = ("magsac",),
+                        settings: str | LocalizationSettings | None = None, seed: int = 0,
+                        sift_map: SiftMap | None = None, vote: VoteContext | None = None) -> list[FrameRecord]:
+    """One :class:`mmn.dataset.TestQuery` through every protocol and estimator -> frame records.
+
+    Retrieval: top-K of the patch descriptors among the submap's volume descriptors (squared L2),
+    the same for every protocol that uses it. ``sift_map`` is needed for the ``sift_map`` protocol,
+    ``vote`` (the submap's :class:`VoteContext`) for the ``vote`` estimator: the query's up
+    direction comes from its INS attitude (roll and pitch only, what an IMU measures); with a match
+    likelihood, ``honest`` and ``random`` poses are verified with every descriptor rank of their
+    own descriptors, the other protocols by their inlier count.
+    """
+    cfg = get_settings(settings)
+    kp2d = query.keypoints[:, :2] if len(query.keypoints) else np.zeros((0, 2))
+    kp3d = query.points3d
+    P, M = len(kp2d), len(kp3d)
+    gt = np.asarray(query.gt_pairs, np.int64).reshape(-1, 2)
+    meta = {"traversal": query.run, "submap": int(query.submap), "camera": query.camera,
+            "timestamp": int(query.timestamp), "image_id": query.image_id,
+            "num_patches": P, "num_volumes": M, "num_gt_pairs": int(len(gt))}
+    if M and P:
+        idx, dist = top_k(patch_desc, volume_desc, cfg.k)
+    else:
+        idx, dist = np.zeros((P, 0), np.int64), np.zeros((P, 0))
+    mask = None
+    if cfg.mutual_k and idx.shape[1]:
+        mask = mutual_mask(patch_desc, volume_desc, idx, cfg.mutual_k)
+    out = []
+    for protocol in protocols:
+        if protocol == "sift_map":
+            if sift_map is None:
+                raise ConfigError("the sift_map protocol needs a SiftMap (build_sift_map)")
+            qd = query_sift_descriptors(query)
+            sidx, sdist = sift_map_topk(qd, sift_map, M, cfg.k)
+            corr = build_correspondences("sift_map", sidx, sdist, kp2d, kp3d, gt,
+                                         ratio=cfg.ratio if sidx.shape[1] >= 2 else None,
+                                         mask=np.isfinite(sdist))
+        elif protocol in ("honest", "random"):
+            corr = build_correspondences(protocol, idx, dist, kp2d, kp3d, gt, k=cfg.k,
+                                         ratio=cfg.ratio if min(cfg.k, M) >= 2 else None,
+                                         mask=mask if protocol == "honest" else None,
+                                         seed=seed, key=query.image_id)
+        else:
+            corr = build_correspondences(protocol, idx, dist, kp2d, kp3d, gt, k=cfg.k)
+        for est in estimators:
+            opts = cfg.estimator_options(est, query.K)
+            if protocol not in HONEST_PROTOCOLS:
+                opts.pop("min_inliers", None)
+            prior = None
+            if est in PRIOR_ESTIMATORS and vote is not None:
+                prior = vote.prior(query, patch_desc if protocol == "honest" else None, volume_desc,
+                                   random_key=query.image_id if protocol == "random" else None, seed=seed)
+            out.append(localize_frame(corr, query.K, est, T_world_camera_true=query.T_submap_camera,
+                                      seed=derive_seed(seed, "pnp", protocol, query.image_id) % (2**31),
+                                      frame=meta, prior=prior, **opts))
+    return out
+
+
+@dataclass
+class VoteContext:
+    """What the ``vote`` estimator needs about one test submap (see :mod:`mmn.pose_voting`).
+
+    ``ground`` the submap's :class:`mmn.pose_voting.GroundModel` (from the ground points the map
+    builder removed), ``camera_height_m`` the camera's height above the ground (measured on the
+    mapping traversals, :func:`rig_camera_height`), ``likelihood`` the checkpoint's
+    :class:`mmn.pose_voting.MatchLikelihood` (None: verify by inlier count).
+    ``gravity_noise_deg`` tilts each query's up direction by that angle about a random horizontal
+    axis (seeded per image): how an IMU's error would affect the estimator.
+    """
+
+    ground: Any
+    camera_height_m: float
+    likelihood: Any = None
+    gravity_noise_deg: float = 0.0      # tilt the measured up direction this much (an IMU's error)
+
+    def prior(self, query, patch_desc=None, volume_desc=None, random_key=None, seed: int = 0):
+        """The :class:`mmn.pose_voting.VotePrior` of ``query``; a verifier from ``patch_desc`` (the
+        query's descriptors) or from the random baseline's descriptors drawn with ``random_key``."""
+
+        R_submap_image = np.asarray(query.T_submap_camera)[:3, :3] @ G_CAMERA_IMAGE[:3, :3]
+        gravity = gravity_in_image(R_submap_image, self.ground.E[2])
+        if self.gravity_noise_deg:
+
+            axis = np.cross(gravity, rng(seed, "gravity-noise", query.image_id).normal(size=3))
+            axis *= math.radians(self.gravity_noise_deg) / np.linalg.norm(axis)
+            gravity = rotation_from_axis_angle(axis) @ gravity
+        verifier = None
+        kp = query.keypoints[:, :2] if len(query.keypoints) else np.zeros((0, 2))
+        M = len(query.points3d)
+        if self.likelihood is not None and len(kp) and M:
+            if random_key is not None:
+                q, d = random_descriptors(len(kp), M, seed=seed, key=random_key)
+                dist = pairwise_sq_distances(q, d)
+            elif patch_desc is not None and volume_desc is not None and len(patch_desc) == len(kp):
+                dist = pairwise_sq_distances(patch_desc, volume_desc)
+            else:
+                dist = None
+            if dist is not None:
+                verifier = RankVerifier.from_distances(kp, query.points3d, dist, self.likelihood,
+                                                       query.image_size)
+        return VotePrior(gravity, self.ground, self.camera_height_m, verifier)
+
+
+def submap_ground(world_path, run: str, submap: int):
+    """The :class:`mmn.pose_voting.GroundModel` of a map's submap (its removed ground points)."""
+
+    lmap = load_map(Path(world_path) / "maps" / run)
+    sm = lmap.load_submap(int(submap), ground=True)
+    if sm.ground_points is None or not len(sm.ground_points):
+        raise DataFormatError(f"submap {submap} has no ground points (the vote estimator needs them)",
+                              lmap.path / "index.json")
+    return GroundModel.from_points(sm.ground_points, sm.up, source=str(lmap.path))
+
+
+def rig_camera_height(world_path, runs: Sequence[str], max_submaps: int = 2) -> float:
+    """Median height of the cameras above the ground, measured on the first submaps of ``runs``.
+
+    A constant of the rig (its mounting height), measured on the mapping traversals' own maps and
+    INS poses, never on the traversal being localised.
+    """
+
+    heights = []
+    for run in runs:
+        lmap = load_map(Path(world_path) / "maps" / run)
+        for i in range(min(int(max_submaps), len(lmap))):
+            sm = lmap.load_submap(i, ground=True)
+            if sm.ground_points is None or len(sm.ground_points) < 3:
+                continue
+            ground = GroundModel.from_points(sm.ground_points, sm.up)
+            for cam in sm.cameras:
+                if len(sm.cameras[cam]):
+                    centres = lmap.camera_poses(i, cam)[:, :3, 3]
+                    heights.append(camera_height_above_ground(centres, ground))
+        if heights:
+            break
+    h = np.concatenate(heights) if heights else np.zeros(0)
+    h = h[np.isfinite(h)]
+    if not len(h):
+        raise DataFormatError(f"no camera above mapped ground in the first submaps of {list(runs)}",
+                              Path(world_path) / "maps")
+    return float(np.median(h))
