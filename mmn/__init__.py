@@ -38,8 +38,9 @@ What each holds, and its notebook:
   ``exercises`` the notebooks' exercises.
 * ``demo`` the whole pipeline on one world; ``cli`` ``python -m mmn <stage>``.
 
-Subpackages (``scene``, ``world``, ``localize``, ``failures``) are one entry of the table; their
-parts import each other without a cycle, and their ``__init__`` re-exports what other code uses.
+Subpackages (``scene``, ``world``, ``dataset``, ``localize``, ``failures``) are one entry of the
+table; their parts import each other without a cycle, and their ``__init__`` re-exports what other
+code uses.
 """
 
 __version__ = "0.1.0"

@@ -17,9 +17,9 @@ import sys
 import numpy as np
 
 from .checkpoint import load_checkpoint, model_digest, resolve_checkpoint
-from .dataset import DatasetInfo
+from .dataset import dataset_from_args, DatasetInfo
 from .errors import ConfigError
-from .inputs import add_input_arguments, dataset_from_args, limit_threads
+from .inputs import add_input_arguments, limit_threads
 from .pose_voting import likelihood_path, MatchLikelihood, rank_quantiles
 from .retrieval import embed_test_data, evaluation_submaps, pairwise_sq_distances
 from .utils import run_stage
@@ -34,7 +34,6 @@ def fit_match_likelihood(model, dataset_root, *, traversal: str = "mapping", fra
     Every ``frame_stride``-th query image; the rank of each ground-truth volume among all volumes of
     its submap, by descriptor distance, becomes a quantile.
     """
-
     info = DatasetInfo(dataset_root)
     test_run = info.meta["world"].get("test_run")
     units = evaluation_submaps(dataset_root, traversal)
@@ -59,7 +58,6 @@ def fit_match_likelihood(model, dataset_root, *, traversal: str = "mapping", fra
 
 
 def build_parser(prog: str | None = None):
-
     ap = argparse.ArgumentParser(
         prog=prog, description="Fit a checkpoint's match likelihood (the vote estimator's verification) "
         "on the validation slice: the test submaps of the mapping traversals, never the held-out one.")

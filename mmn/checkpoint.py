@@ -181,5 +181,4 @@ def resolve_checkpoint(path=None) -> Path:
 
 def model_digest(model) -> str:
     """A short digest of a model's parameters (keys the descriptor cache)."""
-
     return parameter_hash(model)[:16]

@@ -98,7 +98,6 @@ def run_demo(preset: str = DEFAULT_PRESET, seed: int = 0, out=None, checkpoint=N
     log(f"[demo] checkpoint {ckpt} (preset {model.config.preset}, D={model.config.descriptor_dim})")
     likelihood = None
     if any(e in L.PRIOR_ESTIMATORS for e in estimators):
-
         likelihood = checkpoint_likelihood(ckpt, model)
         log(f"[demo] vote estimator: match likelihood {likelihood_path(ckpt)}" if likelihood is not None else
             f"[demo] vote estimator: no match likelihood beside the checkpoint (python -m mmn calibrate "

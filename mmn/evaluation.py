@@ -164,7 +164,6 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
     use_vote = any(e in PRIOR_ESTIMATORS for e in estimators)
     vote_info = None
     if likelihood is not None and not hasattr(likelihood, "log_lr"):
-
         likelihood = MatchLikelihood.load(likelihood)
     if use_vote:
         test_run = info_ds.meta["world"].get("test_run")
@@ -228,7 +227,6 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
 
 
 def build_parser(prog: str | None = None):
-
     ap = argparse.ArgumentParser(
         prog=prog, description="Top-K recall and camera localisation on the held-out test data "
         "(honest and paper protocols, oracle / random / SIFT-map baselines).")
@@ -266,7 +264,6 @@ def main(argv=None, prog: str | None = None) -> int:
     limit_threads()
     likelihood = args.likelihood
     if likelihood is None and any(e in PRIOR_ESTIMATORS for e in estimators):
-
         likelihood = checkpoint_likelihood(ckpt, model)
     out = Path(args.out) if args.out else Path("runs") / f"evaluate-{info.world_path.name}"
     ev = evaluate(info.root, model, traversal=args.traversal, protocols=protocols, estimators=estimators,
@@ -325,7 +322,6 @@ def write_outputs(ev, out: Path, estimator: str | None = None) -> dict:
 
 def frames_per_test_submap(dataset_root, traversal: str | None = None) -> list[int]:
     """Query images per evaluated test submap (without loading them)."""
-
     return frames_per_submap(dataset_root, evaluation_submaps(dataset_root, traversal))
 
 
@@ -339,7 +335,6 @@ def compare_dimensions(checkpoints: Mapping[int, Any], dataset_root, *, traversa
     "protocols": {protocol: summary}, "checkpoint": str}}``; :func:`format_dimension_table`
     prints it. Training the checkpoints is not this function's job.
     """
-
     rows = {}
     for D, ckpt in sorted(checkpoints.items()):
         model = ckpt if hasattr(ckpt, "embed_patches") else load_checkpoint(ckpt)[0]

@@ -182,7 +182,6 @@ def _name(fn: Callable, default: str) -> str:
 # ======================================================================= 01: the Lidar map
 def check_se3_from_xyzrpy(fn: Callable) -> None:
     """``fn(xyzrpy)`` -> the 4x4 pose of one ``x y z roll pitch yaw`` row (RobotCar convention)."""
-
     name = _name(fn, "se3_from_xyzrpy")
     ref = "mmn.geometry.se3_from_xyzrpy"
     g = np.random.default_rng(6)
@@ -222,7 +221,6 @@ def check_se3_from_xyzrpy(fn: Callable) -> None:
 
 
 def _reference_camera(fx=200.0, fy=210.0, cx=160.0, cy=120.0):
-
     return CameraModel("exercise", fx, fy, cx, cy)
 
 
@@ -283,7 +281,6 @@ def check_submap_ids(fn: Callable) -> None:
     """``fn(xyz (N, 3), length_m, min_last_m)`` -> (N,) submap id of every INS row: cut every
     ``length_m`` of travel, the last shorter stretch kept only if at least ``min_last_m`` long
     (-1 for rows of a dropped tail), as :func:`mmn.lidar_map.cut_submaps`."""
-
     name = _name(fn, "submap_ids")
     ref = "mmn.lidar_map.cut_submaps"
     g = np.random.default_rng(3)
@@ -450,7 +447,6 @@ def check_match_tracks(fn: Callable) -> None:
     ``(match (F, M) int, keep (M,) bool)``: the index of the nearest SIFT keypoint within
     ``radius_px`` (-1: none), and which 3D keypoints matched in at least ``min_views`` images
     (as :func:`mmn.mining.nearest_within` and :func:`mmn.mining.count_views`)."""
-
     name = _name(fn, "match_tracks")
     ref = "mmn.mining.nearest_within + count_views"
     g = np.random.default_rng(4)
@@ -502,7 +498,6 @@ def check_greedy_suppression(fn: Callable) -> None:
     """``fn(positions (N, D), priority (N,), radius)`` -> (N,) bool: visiting points by decreasing
     priority (ties: lower index first), keep one unless it lies within ``radius`` of a kept one
     (the 4 m / 32 px rule; :func:`mmn.mining.greedy_suppression`)."""
-
     name = _name(fn, "greedy_suppression")
     ref = "mmn.mining.greedy_suppression"
     g = np.random.default_rng(5)
@@ -603,7 +598,6 @@ def check_soft_margin_triplet_loss(fn: Callable) -> None:
 def check_recall_at_k(fn: Callable) -> None:
     """``fn(query (N, D), database (M, D), true_index (N,), ks)`` -> ``{k: share of queries whose
     true database row is among their k nearest}`` (:func:`mmn.retrieval.recall_at_k`)."""
-
     name = _name(fn, "recall_at_k")
     ref = "mmn.retrieval.recall_at_k"
     g = np.random.default_rng(7)
@@ -623,7 +617,6 @@ def check_recall_at_k(fn: Callable) -> None:
         exp_v = np.array([expected[k] for k in ks])
 
         def hint(gv, q=q, d=d, t=t, ks=ks):
-
             far = np.argsort(-pairwise_sq_distances(q, d), axis=1)
             wrong = np.array([np.mean([t[i] in far[i, :k] for i in range(len(t))]) for k in ks])
             if np.allclose(gv, wrong):
@@ -640,7 +633,6 @@ def check_pose_errors(fn: Callable) -> None:
     """``fn(T_est (4, 4), T_true (4, 4))`` -> ``(translation error m, rotation error degrees)``: the
     distance between the positions and the geodesic angle of ``R_est^T R_true``
     (:func:`mmn.localize.translation_error`, :func:`mmn.localize.rotation_error_deg`)."""
-
     name = _name(fn, "pose_errors")
     ref = "mmn.localize.translation_error / rotation_error_deg"
     g = np.random.default_rng(8)
@@ -678,7 +670,6 @@ def check_pose_errors(fn: Callable) -> None:
 def precision_by_class(class_ids: np.ndarray, correct: np.ndarray) -> dict[str, float]:
     """Share of correct items per semantic class present (names from :data:`mmn.classes.NAMES`,
     ``"unknown"`` for 255): the reference of :func:`check_precision_by_class`."""
-
     ids = np.asarray(class_ids, np.int64)
     ok = np.asarray(correct, bool)
     out = {}
@@ -690,7 +681,6 @@ def precision_by_class(class_ids: np.ndarray, correct: np.ndarray) -> dict[str, 
 def check_precision_by_class(fn: Callable) -> None:
     """``fn(class_ids (N,), correct (N,) bool)`` -> ``{class name: share correct}`` for every class
     present (``mmn.classes.NAMES``; 255 is ``"unknown"``)."""
-
     name = _name(fn, "precision_by_class")
     ref = "mmn.exercises.precision_by_class (the definition)"
     g = np.random.default_rng(9)
@@ -710,7 +700,6 @@ def check_precision_by_class(fn: Callable) -> None:
         keys = sorted(expected)
 
         def hint(gv, ids=ids, ok=ok, keys=keys):
-
             share = {("unknown" if c == UNKNOWN else NAMES[c]): float(np.mean((ids == c) & ok)) for c in np.unique(ids)}
             if np.allclose(gv, [share[k] for k in keys]):
                 return "divide by the number of matches OF THAT CLASS, not by all matches"
@@ -1058,7 +1047,6 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         print(rep.format(), flush=True)
         reports.append(rep)
     if a.json:
-
         write_json_atomic(a.json, [r.to_dict() for r in reports])
     return 0 if all(r.ok for r in reports) else 1
 

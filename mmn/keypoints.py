@@ -238,7 +238,6 @@ def valid_pixel_mask(camera_model, image_size: tuple[int, int], border_px: int =
 def same_place_submaps(world, run_a: str, run_b: str, max_offset_m: float = 15.0) -> list[tuple[int, int]]:
     """Pairs (submap of ``run_a``, submap of ``run_b``) that cover the same stretch of the route:
     the submap of ``run_b`` whose true origin is nearest, if within ``max_offset_m``."""
-
     ma, mb = load_map(world.path / "maps" / run_a), load_map(world.path / "maps" / run_b)
     oa = np.array([np.array(s["origin_true"] or s["origin"])[:3, 3] for s in ma.submaps])
     ob = np.array([np.array(s["origin_true"] or s["origin"])[:3, 3] for s in mb.submaps])

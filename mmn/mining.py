@@ -987,7 +987,6 @@ def plot_rejections(counts: dict, ax=None):
 def sweep(world, configs: dict, submaps: list[tuple[str, int]]) -> list[dict]:
     """Mine the same submaps with several configurations (``{label: MiningConfig}``) and compare:
     pairs, volumes, ISS keypoints with a volume (the test-time database) and the precision."""
-
     maps, truths = {}, {}
     rows = []
     bar = progress(total=len(configs) * len(submaps), desc="sweep")

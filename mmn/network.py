@@ -4,7 +4,7 @@ Three branches: an image branch ``G`` that maps an image patch to a descriptor, 
 branches ``F`` with shared weights (here ONE module, applied to both the positive and the negative
 volume) that map a local volume to a descriptor in the same ``D``-dimensional space.
 
-Image branch (as in the authors' code, ``shared/reference/authors-code.md``)
+Image branch (as in the authors' released code)
     VGG16 conv1_1 ... conv4_3: ten 3x3 'same' convolutions with ReLU (no batch norm by default),
     2x2 max pooling after blocks 1, 2 and 3 only (128x128 in -> 16x16x512), global average pooling
     -> 512, FC 512 + ReLU, FC D, L2 normalisation. :meth:`ImageBranch.preprocess` turns uint8 RGB
@@ -123,7 +123,7 @@ _PRESETS = {
             "norm, D=128). Zero-padded rows are repeat-padded instead of fed as points at the keypoint "
             "(pad_mode='zero' restores that). Load ImageNet VGG16 weights with --vgg-weights as the "
             "paper did; without them the image branch starts from scratch.")),
-    # Chosen by measurement on 2 cores (benchmarks/bench_train.py): see the numbers in the report.
+    # Chosen by measurement on 2 cores (benchmarks/bench_train.py; the README's "Measured choices").
     "cpu": ModelConfig(
         patch_size=64, num_points=256, image_width=0.5, point_width=0.5,
         input_tnet=True, feature_tnet=True, batch_norm=True,
@@ -420,7 +420,6 @@ class MatchNet(nn.Module):
 
     def _embed(self, branch: nn.Module, data, batch_size: int, progress: bool, what: str,
                channels_last: bool = False) -> np.ndarray:
-
         n = len(data)
         out = np.zeros((n, self.config.descriptor_dim), np.float32)
         was_training = self.training
@@ -470,7 +469,6 @@ def build_model(config: ModelConfig | str | dict = "paper") -> MatchNet:
 # ------------------------------------------------------------------------------------ introspection
 def parameter_counts(model: MatchNet) -> dict[str, dict[str, int]]:
     """Trainable parameters per part: ``{"image_branch": {"convs": n, ..., "total": n}, ...}``."""
-
     def count(m: nn.Module | None) -> int:
         return 0 if m is None else sum(p.numel() for p in m.parameters())
 

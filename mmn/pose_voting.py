@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from .checkpoint import model_digest
+from .configs import Config
 from .errors import ConfigError, DataFormatError, MissingFileError, MMNWarning
 from .geometry import (make_se3, project_pinhole, ROBOTCAR_MONO_K, ROBOTCAR_MONO_SIZE,
                        rotation_from_axis_angle, scale_intrinsics)
@@ -192,7 +193,6 @@ class MatchLikelihood:
         return {"format": LIKELIHOOD_FORMAT, **asdict(self)}
 
     def save(self, path) -> Path:
-
         path = Path(path)
         write_json_atomic(path, self.to_dict())
         return path
@@ -320,12 +320,10 @@ class RankVerifier:
 
 # ================================================================================ the voting
 @dataclass(frozen=True)
-class VoteConfig:
-    """Options of :func:`vote_pose` (defaults chosen on the small world's validation slice).
+class VoteConfig(Config):
+    """Options of :func:`vote_pose` (defaults chosen on the small world's validation slice: the
+    README's "Measured choices").
 
-    On that slice (163 images, shipped checkpoint, top-5) the success rate was flat between 30 and
-    100 peaks and best with coarse bins: 360 x 0.5 m 31 %, 180 x 1 m 34 %, 120 x 1.5 m 37 %,
-    90 x 2 m 32 %; top-3 and top-10 candidates did worse than top-5.
     ``yaw_bins`` heading bins over 360 deg, ``cell_m`` the position cell; votes are smoothed over
     3 x 3 x 3 bins. ``peaks`` hypotheses are verified (non-maximum suppressed within
     ``nms_bins`` headings / ``nms_cells`` cells). ``reproj_px`` the inlier threshold (the kit's
@@ -346,11 +344,10 @@ class VoteConfig:
     min_support: int = 4
     refine_support: bool = True
 
-    def check(self) -> "VoteConfig":
+    def validate(self):
         if not (self.yaw_bins >= 8 and self.cell_m > 0 and self.peaks >= 1 and self.reproj_px > 0
                 and 0 <= self.min_depth_m < self.max_depth_m and self.min_support >= 1):
             raise ConfigError(f"bad vote options {self}")
-        return self
 
 
 @dataclass
@@ -445,7 +442,7 @@ def vote_pose(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, gravity
     not outvote the rest). ``verifier`` scores the hypotheses (None: unique inliers among the
     candidates). Deterministic; never raises on bad geometry (a failed :class:`VoteResult`).
     """
-    cfg = config.check()
+    cfg = config
     p2 = np.asarray(points2d, np.float64).reshape(-1, 2)
     p3 = np.asarray(points3d, np.float64).reshape(-1, 3)
     n = len(p2)
@@ -654,7 +651,6 @@ def checkpoint_likelihood(checkpoint, model=None) -> MatchLikelihood | None:
         return None
     lik = MatchLikelihood.load(path)
     if model is not None:
-
         digest = model_digest(model)
         if lik.source.get("checkpoint_digest") != digest:
             warnings.warn(f"{path}: fitted for weights {lik.source.get('checkpoint_digest')}, not these "

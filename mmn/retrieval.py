@@ -102,7 +102,6 @@ def evaluation_submaps(dataset_root, traversal: str | None = None) -> list[tuple
     name: that run's test submaps; ``"mapping"``: the test submaps of every *other* traversal
     (the kit's validation slice for localisation settings, disjoint from the held-out traversal).
     """
-
     info = DatasetInfo(dataset_root)
     units = [(e["run"], int(e["submap"])) for e in info.units("test")]
     test_run = info.meta["world"].get("test_run")
@@ -121,7 +120,6 @@ def evaluation_submaps(dataset_root, traversal: str | None = None) -> list[tuple
 
 def frames_per_submap(dataset_root, submaps: Sequence[tuple[str, int]]) -> list[int]:
     """Query images of each (run, submap) of the test split, read from the index (cheap)."""
-
     info = DatasetInfo(dataset_root)
     want = {(r, int(s)) for r, s in submaps}
     return [len(_load_npy(info.root / e["dir"] / "test" / "queries.npy")) for e in info.units("test")
@@ -155,7 +153,6 @@ def embed_test_data(model, dataset_root, traversal: str | None = None, frame_str
     the same model and stride reads them back). Empty databases and images without keypoints give
     (0, D) descriptor arrays, never an error.
     """
-
     units = list(submaps) if submaps is not None else evaluation_submaps(dataset_root, traversal)
     dim = int(model.config.descriptor_dim)
     digest = model_digest(model) if cache_dir is not None else None

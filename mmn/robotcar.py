@@ -3,7 +3,7 @@
 The same code reads a real RobotCar traversal and the synthetic world's output (which is written
 with the writers below), so the loaders are exercised by every test.
 
-Formats (see the SDK and ``shared/reference/robotcar-formats.md``):
+Formats (as the Oxford RobotCar SDK reads them):
 
 * ``gps/ins.csv`` -- 15 columns, poses as ``northing, easting, down, roll, pitch, yaw``.
 * ``<sensor>.timestamps`` -- lines ``<unix microseconds> <chunk>``.

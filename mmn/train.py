@@ -77,7 +77,7 @@ PAPER_LEARNING_RATE = 6e-5
 
 # Optimisation defaults per model preset (the train configurations of the same names). The paper: batch 64, Adam 6e-5, 20 epochs (authors' code).
 # cpu / tiny start from scratch, where 6e-5 learns too slowly: their rates were chosen by measurement
-# (recall after a fixed number of steps on the synthetic set, see the report of issue 4).
+# (recall after a fixed number of steps on the synthetic set, benchmarks/bench_train.py).
 TRAINING_DEFAULTS: dict[str, dict[str, Any]] = {
     "paper": {"batch_size": 64, "lr": PAPER_LEARNING_RATE, "epochs": 20},
     "cpu": {"batch_size": 32, "lr": 3e-4, "epochs": 10},
@@ -401,7 +401,6 @@ def validation_triplets(root: str | os.PathLike, num_points: int, split: str = "
     Negatives are any other volume of the split but never one within 2 m of the positive's keypoint
     (``exclude_false_negatives``): a histogram of d_neg should not contain the same place seen again.
     """
-
     return TripletDataset(root, split=split, num_points=num_points, seed=seed, negatives="any",
                           exclude_false_negatives=True)
 
@@ -448,7 +447,6 @@ def nearest_neighbours(model: MatchNet, val_set, n: int = 4, k: int = 3, seed: i
     rank of the true volume among all volumes of the submap) and ``volumes`` (k + 1, N, 3): the
     retrieved volumes then the true one (for :func:`plot_nearest_neighbours`).
     """
-
     groups = [g for g in val_set.groups if len(g["patches"]) and len(g["volumes"])]
     if not groups:
         raise ConfigError("the retrieval set has no patches to query")
@@ -513,7 +511,6 @@ def plot_nearest_neighbours(examples: list[dict], fig=None):
 
 # ---------------------------------------------------------------------------------------- training
 def _versions() -> dict:
-
     return {"mmn": str(__version__), "torch": str(torch.__version__), "numpy": str(np.__version__)}
 
 

@@ -106,7 +106,7 @@ def test_demo_mines_only_the_held_out_traversal(info, checkpoint, tmp_path, monk
         asked.update(kwargs, world=world.path)
         raise Stop
 
-    monkeypatch.setattr(D, "ensure_dataset", fake_ensure)
+    monkeypatch.setattr(D.build, "ensure_dataset", fake_ensure)   # what resolve_dataset calls
     with pytest.raises(Stop):
         demo.run_demo(world_dir=info.world_path, checkpoint=checkpoint, out=tmp_path, log=lambda *_: None)
     assert asked == {"held_out_only": True, "world": info.world_path}

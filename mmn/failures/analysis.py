@@ -105,7 +105,6 @@ def frame_inputs(query, truth=None, mining_config=None) -> FrameInputs:
     """A :class:`FrameInputs` from a :class:`mmn.dataset.TestQuery` and the run's
     :class:`mmn.world.GroundTruth` (None: no truth columns). ``mining_config`` (the dataset's
     :class:`mmn.mining.MiningConfig`) gives the truth tolerances (3 px, depth tolerance)."""
-
     cfg = mining_config or mining.MiningConfig()
     kp2d = np.asarray(query.keypoints, np.float64)[:, :2].reshape(-1, 2)
     fi = FrameInputs(image_id=query.image_id, run=query.run, submap=int(query.submap),
@@ -260,10 +259,8 @@ def analyze_frame(fi: FrameInputs, patch_desc: np.ndarray, volume_desc: np.ndarr
     ``estimator_options`` override both. Never raises on degenerate frames (no patches, empty
     database): they come back failed, with their cause.
     """
-
     cfg = None
     if settings is not None:
-
         cfg = get_settings(settings, k=k)
         k = cfg.k
     k = DEFAULT_K if k is None else int(k)
@@ -560,7 +557,6 @@ class FailureAnalysis:
         if key not in self._submaps:
             sm = None
             if self.world_path is not None and (Path(self.world_path) / "maps" / run).exists():
-
                 sm = load_map(Path(self.world_path) / "maps" / run).load_submap(int(submap), ground=False)
             self._submaps[key] = sm
         return self._submaps[key]
@@ -605,23 +601,18 @@ def analyze(dataset, checkpoint=None, *, model=None, descriptors: Iterable | Non
     Cost: embedding the patches the first time dominates; from the descriptor cache it is RANSAC
     alone (MAGSAC++ runs all its iterations on frames with few correct candidates).
     """
-
     t0 = time.perf_counter()
     info = dataset if isinstance(dataset, DatasetInfo) else DatasetInfo(dataset)
     rules = rules or CauseRules()
     estimator_config(estimator, **estimator_options)  # fail early on bad options
     if settings == "default":
-
         settings = DEFAULT_SETTINGS
     cfg_settings = None
     if settings is not None:
-
         cfg_settings = get_settings(settings, k=k)
     ckpt_name = None
     if descriptors is None:
-
         if model is None:
-
             checkpoint = Path(checkpoint) if checkpoint is not None else default_checkpoint()
             model, _ = load_checkpoint(checkpoint)
             ckpt_name = str(checkpoint)

@@ -214,7 +214,6 @@ def plot_query(result: FailureAnalysis, index: int, fig=None, max_map_points: in
     image = None
     if result.world_path is not None:
         try:
-
             image = RobotCarRun(Path(result.world_path) / f.run).image(f.camera, f.timestamp)
         except Exception as e:  # noqa: BLE001 - a figure must not fail for a missing image
             warnings.warn(f"{f.image_id}: cannot read the image ({e})", MMNWarning, stacklevel=2)
@@ -259,7 +258,6 @@ def plot_query(result: FailureAnalysis, index: int, fig=None, max_map_points: in
     cmap = None
     if result.world_path is not None:
         try:
-
             cmap = World(result.world_path).truth(f.run).image_class(f.camera, f.timestamp)
         except Exception:  # noqa: BLE001
             cmap = None

@@ -23,11 +23,12 @@ prevalence of e.g. tree-dominated views among failed and successful frames can b
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 
 from .. import classes
+from ..configs import Config
 from ..localize import estimator_config
 
 
@@ -71,7 +72,7 @@ def group_index(labels) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class CauseRules:
+class CauseRules(Config):
     """Thresholds of the cause rules (see the module docstring). Counts are absolute: with images
     of another resolution (the presets render 256-1024 px) adjust ``min_patches``."""
 
@@ -81,9 +82,6 @@ class CauseRules:
     tree_share: float = 0.4
     min_correct: int = 6
     use_ransac_budget: bool = True   # also require the correct share RANSAC's budget can find
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 def min_inlier_ratio(estimator: str = DEFAULT_ESTIMATOR, **estimator_options) -> float:

@@ -171,10 +171,9 @@ def estimator_config(estimator: str, **overrides) -> dict[str, Any]:
 
 def vote_config(conf: Mapping[str, Any]):
     """The :class:`mmn.pose_voting.VoteConfig` of an ``ESTIMATORS["vote"]``-style dict (checked)."""
-
     extra = {k: conf[k] for k in ("peaks", "yaw_bins", "cell_m") if k in conf}
     return VoteConfig(reproj_px=float(conf["reproj_px"]), min_support=int(conf["min_inliers"]),
-                      **extra).check()
+                      **extra)
 
 
 def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray,
@@ -263,7 +262,6 @@ def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray,
 
 
 def _estimate_vote(p2, p3, K, conf, prior, patch_ids, point_ids, t0, fail) -> PoseResult:
-
     n = len(p2)
     if prior is None:
         return fail("no_prior", "the vote estimator needs the query's up direction and the submap's "

@@ -341,7 +341,6 @@ def mutual_mask(patch_desc: np.ndarray, volume_desc: np.ndarray, topk_idx: np.nd
                 k_back: int = 1) -> np.ndarray:
     """(P, K) bool: candidate (patch p, volume v) is kept when p is among the ``k_back`` nearest
     patches of v as well (mutual nearest neighbours; uses descriptors only, no ground truth)."""
-
     idx = np.asarray(topk_idx, np.int64)
     P = len(idx)
     if P == 0 or idx.shape[1] == 0 or len(volume_desc) == 0:

@@ -106,11 +106,9 @@ class VoteContext:
     def prior(self, query, patch_desc=None, volume_desc=None, random_key=None, seed: int = 0):
         """The :class:`mmn.pose_voting.VotePrior` of ``query``; a verifier from ``patch_desc`` (the
         query's descriptors) or from the random baseline's descriptors drawn with ``random_key``."""
-
         R_submap_image = np.asarray(query.T_submap_camera)[:3, :3] @ G_CAMERA_IMAGE[:3, :3]
         gravity = gravity_in_image(R_submap_image, self.ground.E[2])
         if self.gravity_noise_deg:
-
             axis = np.cross(gravity, rng(seed, "gravity-noise", query.image_id).normal(size=3))
             axis *= math.radians(self.gravity_noise_deg) / np.linalg.norm(axis)
             gravity = rotation_from_axis_angle(axis) @ gravity
@@ -133,7 +131,6 @@ class VoteContext:
 
 def submap_ground(world_path, run: str, submap: int):
     """The :class:`mmn.pose_voting.GroundModel` of a map's submap (its removed ground points)."""
-
     lmap = load_map(Path(world_path) / "maps" / run)
     sm = lmap.load_submap(int(submap), ground=True)
     if sm.ground_points is None or not len(sm.ground_points):
@@ -148,7 +145,6 @@ def rig_camera_height(world_path, runs: Sequence[str], max_submaps: int = 2) -> 
     A constant of the rig (its mounting height), measured on the mapping traversals' own maps and
     INS poses, never on the traversal being localised.
     """
-
     heights = []
     for run in runs:
         lmap = load_map(Path(world_path) / "maps" / run)

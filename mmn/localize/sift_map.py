@@ -11,6 +11,7 @@ from typing import Sequence
 
 import numpy as np
 
+from ..configs import Config
 from ..geometry import invert_se3
 from ..keypoints import SIFT_BASE_SIGMA, SiftConfig, to_grey, valid_pixel_mask
 from ..lidar_map import load_map
@@ -45,7 +46,7 @@ class SiftMap:
 
 
 @dataclass(frozen=True)
-class SiftMapConfig:
+class SiftMapConfig(Config):
     """How the SIFT map is built (see :func:`build_sift_map`)."""
 
     max_views_per_run: int = 8          # mapping images per traversal and camera, evenly spaced
@@ -85,7 +86,6 @@ def _sift_descriptors(grey: np.ndarray, kp: np.ndarray | None = None, mask=None,
 def query_sift_descriptors(query) -> np.ndarray:
     """(P, 128) SIFT descriptors of a :class:`mmn.dataset.TestQuery`'s keypoints (NaN rows where
     OpenCV could not describe one)."""
-
     if len(query.keypoints) == 0:
         return np.zeros((0, 128), np.float32)
     return _sift_descriptors(to_grey(query.image()), query.keypoints[:, :4])[1]
@@ -111,7 +111,6 @@ def build_sift_map(world, run: str, submap: int, points3d: np.ndarray, image_siz
     association, making the baseline weaker than a real one). The query side stays honest: its
     SIFT descriptors are matched to the map's with top-K, no ground truth.
     """
-
     cfg = config or SiftMapConfig()
     lmap = load_map(world.path / "maps" / run)
     entry = lmap.submaps[int(submap)]
@@ -196,7 +195,6 @@ def sift_map_topk(query_desc: np.ndarray, sift_map: SiftMap, num_keypoints: int,
     padded with its last candidate repeated at infinite distance is avoided: the columns are cut
     to the smallest count). Query rows OpenCV could not describe (NaN) get no candidates.
     """
-
     P = len(query_desc)
     if P == 0 or len(sift_map) == 0:
         return np.zeros((P, 0), np.int64), np.zeros((P, 0))

@@ -24,7 +24,6 @@ SYNTHETIC_IMAGE_SIZE = ROBOTCAR_MONO_SIZE     # (height, width)
 def synthetic_camera_pose(g: np.random.Generator) -> np.ndarray:
     """A vehicle-like ``T_world_camera`` in a submap-like NED frame: within 30 m of the origin,
     1.5-2.5 m above the ground (z down), any heading, a few degrees of pitch and roll."""
-
     xyz = [g.uniform(-30, 30), g.uniform(-30, 30), -g.uniform(1.5, 2.5)]
     rpy = [g.normal(0, 0.03), g.normal(0, 0.03), g.uniform(-np.pi, np.pi)]
     return se3_from_xyzrpy(np.r_[xyz, rpy])

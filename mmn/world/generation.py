@@ -359,7 +359,6 @@ def generate_world(out, preset: str = "small", seed: int = 0, runs: int | None =
 
 
 def _version() -> str:
-
     return __version__
 
 

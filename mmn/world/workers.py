@@ -74,7 +74,6 @@ class _Work:
 
 
 def _lidar_task(w: _Work) -> dict:
-
     scene, rc = _worker_scene(w.run)
     rays0, t0 = _RAYS_CAST[0], time.process_time()
     cfg, seed = _WORKER["config"], _WORKER["seed"]
