@@ -112,6 +112,15 @@ def run_demo(preset: str = DEFAULT_PRESET, seed: int = 0, out=None, checkpoint=N
     for e in ev.estimators:
         log(f"\nLocalisation on the held-out traversal {ev.info['traversal']} ({e}, top-{ev.info['settings']['k']}):\n")
         log(ev.table(e, markdown=False))
+        s = results["by_estimator"][e]
+        if "honest" in s:
+            floors = ", ".join(f"{name} {100 * s[p]['success_rate']:.1f} %"
+                               for p, name in (("prior", "priors alone"), ("random", "random descriptors"))
+                               if p in s and s[p]["success_rate"] is not None)
+            ceiling = (f"; ceiling: oracle {100 * s['oracle']['success_rate']:.1f} %"
+                       if "oracle" in s and s["oracle"]["success_rate"] is not None else "")
+            log(f"{e}: honest {100 * s['honest']['success_rate']:.1f} % at (10 m, 45 deg) beside its "
+                f"floors ({floors}){ceiling}")
     rec = dict(zip(ev.recall["ks"], ev.recall["recall"]))
     ch = dict(zip(ev.recall["ks"], ev.recall["chance"]))
     log(f"\ntop-K recall of the ground-truth pairs: @1 {rec[1]:.3f} (chance {ch[1]:.3f}), "

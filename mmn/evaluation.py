@@ -35,7 +35,7 @@ from . import configs
 from .dataset import dataset_from_args, DatasetInfo
 from .errors import ConfigError
 from .inputs import add_input_arguments, limit_threads
-from .localize import (ALL_PROTOCOLS, build_sift_map, estimator_config, format_table, FrameRecord,
+from .localize import (DEFAULT_IMU_TILT_SIGMA_DEG, ALL_PROTOCOLS, build_sift_map, estimator_config, format_table, FrameRecord,
                        get_settings, group_records, LocalizationSettings, localize_test_query,
                        plot_success_curves, PRIOR_ESTIMATORS, rig_camera_height,
                        SiftMapConfig, submap_ground, summarize, VoteContext)
@@ -98,15 +98,45 @@ class Evaluation:
         est = estimator or self.estimators[0]
         out = {"protocols": self.summaries(est), "estimator": est,
                "by_estimator": {e: self.summaries(e) for e in self.estimators},
+               "assumptions": {e: self.assumptions(e) for e in self.estimators},
                "recall": self.recall, "info": self.info}
         return _finite(json.loads(json.dumps(out, default=lambda o: json_default(o, strict=False))))
+
+    def assumptions(self, estimator: str | None = None) -> dict[str, str]:
+        """What every row of ``estimator`` assumes beside its numbers: the submap, the map, the priors."""
+        est = estimator or self.estimators[0]
+        vote = self.info.get("vote") or {}
+        out = {
+            "submap": "known: the submap whose time range holds the query's timestamp (the query's own "
+                      "drive, about 60 m of road), as in the paper",
+            "map": "same-drive: the submap is built from the query traversal's own Lidar scans and INS "
+                   "(the paper's protocol)",
+            "reference pose": self.info.get("reference_pose", ""),
+        }
+        if est in PRIOR_ESTIMATORS:
+            noise = float(vote.get("imu_tilt_sigma_deg") or 0.0)
+            out["gravity"] = (f"a simulated IMU: the query's INS roll and pitch with a {noise:g} deg "
+                              f"(1 sigma) error on each" if noise else
+                              "the query's INS roll and pitch, no added error")
+            if "camera_height_m" in vote:
+                out["camera height"] = (f"{vote['camera_height_m']:.2f} m above the mapped ground, measured "
+                                        f"on {', '.join(vote.get('camera_height_from', []))}")
+            out["prior row"] = ("heading uniform, camera centre uniform on the submap's mapped ground at "
+                                "that height, the measured up direction; no descriptor")
+        else:
+            out["gravity"] = "not used"
+            out["camera height"] = "not used"
+            out["prior row"] = ("camera centre uniform in the box of the submap's 3D keypoints, orientation "
+                                "uniform; no descriptor")
+        out["oracle rows"] = "paper and oracle choose correspondences with ground truth (upper bounds)"
+        return out
 
     def records_json(self) -> list[dict]:
         return [r.to_dict() for r in self.records]
 
 
 PROTOCOL_SHORT = {"honest": "honest", "paper": "paper (oracle-filtered)", "oracle": "oracle (GT pairs)",
-                  "random": "random descriptors", "sift_map": "SIFT map"}
+                  "random": "random descriptors", "prior": "priors only (floor)", "sift_map": "SIFT map"}
 
 
 def _finite(o):
@@ -125,7 +155,7 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
              settings: str | LocalizationSettings | Mapping | None = None, k: int | None = None,
              frame_stride: int = 1, seed: int = 0, cache_dir=None, sift_map: SiftMapConfig | None = None,
              show_progress: bool | None = None, on_frame=None, likelihood=None,
-             gravity_noise_deg: float = 0.0) -> Evaluation:
+             imu_tilt_sigma_deg: float = DEFAULT_IMU_TILT_SIGMA_DEG) -> Evaluation:
     """Localise every evaluated query image of the test data under every protocol and estimator.
 
     ``dataset_root``: a built dataset (:func:`mmn.dataset.ensure_dataset`); ``model``: a loaded
@@ -145,8 +175,8 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
     maps and the rig's camera height from the mapping traversals' maps; ``likelihood`` (a
     :class:`mmn.pose_voting.MatchLikelihood` or its JSON file, e.g. the checkpoint's
     :func:`mmn.pose_voting.checkpoint_likelihood`) verifies its honest and random poses with every
-    descriptor rank (None: by inlier count); ``gravity_noise_deg`` simulates an IMU's tilt error
-    (:class:`VoteContext`).
+    descriptor rank (None: by inlier count); ``imu_tilt_sigma_deg`` is the simulated IMU's roll and
+    pitch error that the up direction carries (:class:`VoteContext`).
     """
     import time as _time
 
@@ -176,7 +206,7 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
                                       "count (paper, oracle, sift_map)") if likelihood is not None
                      else "inlier count among the candidates (no match likelihood given)",
                      "likelihood": None if likelihood is None else likelihood.source,
-                     "gravity_noise_deg": float(gravity_noise_deg)}
+                     "imu_tilt_sigma_deg": float(imu_tilt_sigma_deg)}
     t_start = _time.perf_counter()
     records: list[FrameRecord] = []
     done_submaps = []
@@ -199,7 +229,7 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
                                   sd.queries[0].points3d_true, config=sift_map)
             timing["sift_map_s"] += _time.perf_counter() - t0
         vote = (VoteContext(submap_ground(info_ds.world_path, sd.run, sd.submap), camera_height, likelihood,
-                            gravity_noise_deg) if use_vote else None)
+                            imu_tilt_sigma_deg) if use_vote else None)
         for q, pd in zip(sd.queries, sd.patch_desc):
             frame_recs = localize_test_query(q, pd, sd.volume_desc, protocols=protocols,
                                              estimators=estimators, settings=cfg, seed=seed,
@@ -236,8 +266,9 @@ def build_parser(prog: str | None = None):
                     help="comma-separated: magsac, epnp, vote (gravity-aware pose voting; default magsac)")
     ap.add_argument("--likelihood", default=None,
                     help="vote's match likelihood file (default: the one beside the checkpoint, if any)")
-    ap.add_argument("--gravity-noise-deg", type=float, default=0.0,
-                    help="vote: tilt each query's up direction by this angle (an IMU's error; default 0)")
+    ap.add_argument("--imu-tilt-sigma-deg", type=float, default=DEFAULT_IMU_TILT_SIGMA_DEG,
+                    help="vote: the simulated IMU's roll and pitch error, 1 sigma each (default "
+                         f"{DEFAULT_IMU_TILT_SIGMA_DEG:g}, a consumer-grade IMU; 0: the INS attitude as it is)")
     ap.add_argument("--protocols", default=",".join(ALL_PROTOCOLS),
                     help=f"comma-separated subset of {','.join(ALL_PROTOCOLS)} (default all)")
     ap.add_argument("--localization-preset", dest="settings", default=None,
@@ -269,7 +300,7 @@ def main(argv=None, prog: str | None = None) -> int:
     ev = evaluate(info.root, model, traversal=args.traversal, protocols=protocols, estimators=estimators,
                   settings=args.settings, k=args.k, frame_stride=args.frame_stride,
                   cache_dir=out / "descriptors", show_progress=False if args.no_progress else None,
-                  likelihood=likelihood, gravity_noise_deg=args.gravity_noise_deg)
+                  likelihood=likelihood, imu_tilt_sigma_deg=args.imu_tilt_sigma_deg)
     write_outputs(ev, out)
     for e in ev.estimators:
         print(f"\n{e}, top-{ev.info['settings']['k']}, {ev.info['frames_evaluated']} of "
@@ -304,7 +335,9 @@ def write_outputs(ev, out: Path, estimator: str | None = None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     results = ev.results(estimator)
     write_json_atomic(out / "records.json", ev.records_json())
-    tables = "\n".join(f"## {e}\n\n{ev.table(e)}" for e in ev.estimators)
+    tables = "\n".join(f"## {e}\n\n{ev.table(e)}\n" + "\n".join(
+        ["| assumption | |", "|---|---|"] + [f"| {k} | {v} |" for k, v in ev.assumptions(e).items()]) + "\n"
+        for e in ev.estimators)
     write_text_atomic(out / "table.md", tables)
     fig = ev.plot_curves(estimator)
     with atomic_path(out / "success_curves.png") as tmp:

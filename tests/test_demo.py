@@ -63,7 +63,7 @@ def demo_run(info, checkpoint, tmp_path_factory):
 def test_results_json_shape(demo_run):
     out, results, log = demo_run
     on_disk = json.loads((out / "results.json").read_text())
-    assert set(on_disk["protocols"]) == {"honest", "paper", "oracle", "random", "sift_map"}
+    assert set(on_disk["protocols"]) == {"honest", "paper", "oracle", "random", "prior", "sift_map"}
     frames = {s["frames"] for s in on_disk["protocols"].values()}
     assert len(frames) == 1                     # every protocol on the same frames
     n = frames.pop()
@@ -79,7 +79,7 @@ def test_results_json_shape(demo_run):
     assert f"evaluating {n} of" in log
     records = json.loads((out / "records.json").read_text())
     assert on_disk["estimator"] == "vote" and set(on_disk["by_estimator"]) == set(demo.DEFAULT_ESTIMATORS)
-    assert len(records) == 5 * n * len(demo.DEFAULT_ESTIMATORS)
+    assert len(records) == 6 * n * len(demo.DEFAULT_ESTIMATORS)
     assert not list(out.glob(".*.tmp*"))        # nothing half-written
     # frames whose top-K candidates hold >= 4 correct matches, from the records
     honest = on_disk["protocols"]["honest"]
@@ -92,6 +92,17 @@ def test_results_json_shape(demo_run):
     vote = on_disk["info"]["vote"]
     assert 0.5 < vote["camera_height_m"] < 3.0
     assert on_disk["info"]["traversal"] not in vote["camera_height_from"]
+    # every row has its floor beside it: the priors alone, as an expectation over many draws
+    for est in demo.DEFAULT_ESTIMATORS:
+        prior = on_disk["by_estimator"][est]["prior"]
+        assert prior["expected_over_draws"] and prior["frames"] == n
+        shares = [r["gate_shares"] for r in records if r["protocol"] == "prior" and r["estimator"] == est]
+        assert prior["success_rate"] == pytest.approx(np.mean([s[0] for s in shares]))
+        rates = [g["success_rate"] for g in prior["gates"]]
+        assert rates == sorted(rates, reverse=True)              # stricter gates, lower floor
+    # the gravity-aware estimator's priors are worth more than the PnP estimators' (known submap only)
+    assert on_disk["by_estimator"]["vote"]["prior"]["success_rate"] > \
+        on_disk["by_estimator"]["magsac"]["prior"]["success_rate"]
 
 
 def test_demo_mines_only_the_held_out_traversal(info, checkpoint, tmp_path, monkeypatch):
@@ -143,12 +154,14 @@ def test_sift_map_baseline_is_built_from_the_mapping_traversals(info):
     world = World(info.world_path)
     q = next(D.load_test_queries(info.root, num_points=8, submaps=[
         (info.meta["world"]["test_run"], 0)]))
-    smap = L.build_sift_map(world, q.run, q.submap, q.points3d, q.image_size, q.points3d_true)
+    # the idealised upper bound: mapping images at their true poses, the world's depth images
+    smap = L.build_sift_map(world, q.run, q.submap, q.points3d, q.image_size, q.points3d_true,
+                            config=L.SiftMapConfig(use_truth=True))
     assert q.run not in smap.runs and len(smap.runs) == len(world.runs) - 1
     assert smap.registered == "truth" and smap.views > 0 and len(smap) > 0
     assert smap.descriptors.shape == (len(smap), 128) and smap.keypoint.max() < len(q.points3d)
-    # without the truth (real data): INS poses and a Lidar z-buffer, still a map
-    ins = L.build_sift_map(world, q.run, q.submap, q.points3d, q.image_size, None)
+    # the default, what a user has: INS poses and a Lidar z-buffer, even when the truth is at hand
+    ins = L.build_sift_map(world, q.run, q.submap, q.points3d, q.image_size, q.points3d_true)
     assert ins.registered == "ins" and len(ins) > 0
     qd = L.query_sift_descriptors(q)
     assert qd.shape == (len(q.keypoints), 128) and np.isfinite(qd).all(1).mean() > 0.9
@@ -254,3 +267,44 @@ def test_demo_needs_a_checkpoint(tmp_path, monkeypatch):
         C.resolve_checkpoint(tmp_path / "missing.pt")
     assert E.choose_stride(100, 120) == 1 and E.choose_stride(792, 120) == 7
     assert demo.default_out("small-seed3").as_posix() == "runs/demo-small-seed3"
+
+
+def test_honest_outputs_do_not_depend_on_ground_truth(info, checkpoint, tmp_path, monkeypatch):
+    """The leak test: through the real evaluation path, removing the ground-truth pairs and
+    perturbing the true pose, the true 3D points and the classes leaves every honest, random and
+    prior output bit-identical (the reference pose, the INS one, stays: it is the query's own data)."""
+    import dataclasses
+
+    from mmn import retrieval
+
+    model, _ = C.load_checkpoint(checkpoint)
+    real_loader = retrieval.load_test_queries
+
+    def without_truth(*args, **kwargs):
+        g = np.random.default_rng(5)
+        for q in real_loader(*args, **kwargs):
+            T_wrong = q.T_submap_camera_true.copy()
+            T_wrong[:3, 3] += g.normal(scale=20.0, size=3)
+            yield dataclasses.replace(
+                q, gt_pairs=np.zeros((0, 2), np.int64), gt_correct=np.zeros(0, bool),
+                T_submap_camera_true=T_wrong, labels3d=np.zeros_like(q.labels3d),
+                points3d_true=q.points3d_true + g.normal(scale=1.0, size=q.points3d_true.shape))
+
+    def run():
+        return E.evaluate(info.root, model, protocols=("honest", "random", "prior"),
+                          estimators=("vote", "magsac"), settings=FAST, frame_stride=8,
+                          cache_dir=tmp_path / "cache", show_progress=False).records
+
+    with_truth = run()
+    monkeypatch.setattr(retrieval, "load_test_queries", without_truth)
+    blind = run()
+    assert len(with_truth) == len(blind) > 0
+    ground_truth_fields = {"num_correct", "num_correct_inliers", "time_s"}   # diagnostics, timing
+    def honest_part(rec):
+        d = {k: v for k, v in rec.to_dict().items() if k not in ground_truth_fields}
+        d["frame"] = {k: v for k, v in d["frame"].items() if k != "num_gt_pairs"}
+        return d
+
+    for a, b in zip(with_truth, blind):
+        assert honest_part(a) == honest_part(b), (a.protocol, a.estimator, a.frame)
+    assert any(r.num_correct for r in with_truth) and not any(r.num_correct for r in blind)

@@ -211,9 +211,9 @@ def test_pure_outliers_never_crash_and_are_not_recovered():
     p3 = g.uniform(-50, 50, (200, 3))
     for est in ("epnp", "magsac"):
         res = L.estimate_pose(p2, p3, K, est, iterations=2000)
-        assert res.success in (True, False)
-        if res.success:
-            assert res.num_inliers < 20  # chance consensus only
+        assert res.num_inliers < 20  # chance consensus only, whether or not a pose passed
+        if not res.success:
+            assert res.failure in L.FAILURES and res.reason
 
 
 def test_too_few_inliers_is_rejected_with_the_pose_kept():
@@ -443,7 +443,7 @@ def test_success_curves_table_and_plot(tmp_path):
     table = L.format_table({k: L.summarize(v) for k, v in groups.items()})
     assert "| a / honest |" in table and "b / paper *" in table and "50.0 %" in table
     text = L.format_table({"honest": L.summarize(recs)}, markdown=False)
-    assert "honest" in text and "Successes" in text
+    assert "honest" in text and "Successes" in text and "5 m, 10°" in text and "of evaluated" in text
     fig = L.plot_success_curves({"honest": recs, "paper": groups[("b", "paper")]})
     fig.savefig(tmp_path / "curves.png")
     assert (tmp_path / "curves.png").stat().st_size > 0
@@ -570,3 +570,78 @@ def test_driver_degenerate_frames_are_recorded_failures():
         s = L.summarize([r for r in recs if r.estimator == "magsac"])
         assert s["successes"] == 0
         json.dumps(s, allow_nan=False)
+
+
+# ------------------------------------------------------------------------------- the prior floor
+def _flat_street(length=60.0, width=20.0, height=1.5):
+    """A flat mapped ground (NED: up is -z) and a camera on it looking along the street."""
+    from mmn.geometry import make_se3
+    from mmn.pose_voting import GroundModel, VotePrior, gravity_in_image
+
+    g = np.random.default_rng(0)
+    ground_points = np.c_[g.uniform(0, length, 20000), g.uniform(-width / 2, width / 2, 20000), np.zeros(20000)]
+    up = np.array([0.0, 0.0, -1.0])
+    ground = GroundModel.from_points(ground_points, up)
+    T = make_se3(np.eye(3), np.array([length / 2, 0.0, -height]))
+    gravity = gravity_in_image(T[:3, :3] @ G_CAMERA_IMAGE[:3, :3], up)
+
+    class Query:
+        image_id = "street"
+        keypoints = np.c_[g.uniform(0, 1024, (300, 2)), np.ones((300, 2))]
+        points3d = ground_points[:200]
+        T_submap_camera = T
+
+    return Query(), VotePrior(gravity, ground, height), ground
+
+
+def test_vote_prior_draws_respect_the_priors_and_match_the_analytic_floor():
+    from mmn.pose_voting import gravity_in_image
+
+    query, prior, ground = _flat_street()
+    T = L.prior_poses("vote", 4000, np.random.default_rng(1), prior=prior)
+    up = ground.E[2]
+    # every draw: the measured up direction, the rig's height above the ground, on mapped ground
+    for Ti in T[:50]:
+        np.testing.assert_allclose(gravity_in_image(Ti[:3, :3] @ G_CAMERA_IMAGE[:3, :3], up),
+                                   prior.gravity_image, atol=1e-9)
+    centres = T[:, :3, 3] @ ground.E.T
+    np.testing.assert_allclose(centres[:, 2] - ground.height_at(centres[:, :2]), 1.5, atol=1e-9)
+    # heading uniform (a 45 deg gate keeps 90 of 360 deg), position uniform on the mapped cells
+    lo, hi = ground.extent
+    cells = np.argwhere(np.isfinite(ground.height))
+    xy = ground.origin + (cells + 0.5) * ground.cell_m
+    c_true = (query.T_submap_camera[:3, 3] @ ground.E.T)[:2]
+    near = np.mean(np.linalg.norm(xy - c_true, axis=1) <= 10.0)
+    rec = L.prior_record(query, "vote", prior=prior, draws=4000)
+    expected = near * 0.25
+    assert rec.status == "localised" and rec.gate_shares[0] == pytest.approx(expected, abs=0.02)
+    assert rec.gate_shares == sorted(rec.gate_shares, reverse=True)
+    again = L.prior_record(query, "vote", prior=prior, draws=4000)
+    assert again.gate_shares == rec.gate_shares and again.T_world_camera == rec.T_world_camera  # seeded
+
+
+def test_pnp_prior_is_uniform_on_rotations_and_needs_what_it_draws_from():
+    query, prior, _ = _flat_street()
+    T = L.prior_poses("magsac", 20000, np.random.default_rng(2), points3d=query.points3d)
+    np.testing.assert_allclose(np.einsum("nij,nkj->nik", T[:, :3, :3], T[:, :3, :3]), np.tile(np.eye(3), (20000, 1, 1)),
+                               atol=1e-9)
+    angle = L.rotation_error_deg(T, query.T_submap_camera)
+    # uniform on SO(3): P(angle <= a) = (a - sin a) / pi
+    a = np.radians(45.0)
+    assert np.mean(angle <= 45.0) == pytest.approx((a - np.sin(a)) / np.pi, abs=0.006)
+    lo, hi = query.points3d.min(0), query.points3d.max(0)
+    assert (T[:, :3, 3] >= lo - 1e-9).all() and (T[:, :3, 3] <= hi + 1e-9).all()
+    with pytest.raises(ConfigError):
+        L.prior_poses("vote", 3, np.random.default_rng(0))
+    assert L.prior_record(query, "vote").status == "failed"      # no VotePrior: a recorded failure
+
+
+def test_summaries_of_prior_records_report_the_expectation():
+    query, prior, _ = _flat_street()
+    recs = [L.prior_record(query, "vote", prior=prior, seed=s) for s in range(5)]
+    s = L.summarize(recs)
+    assert s["expected_over_draws"] and s["frames"] == 5
+    assert s["success_rate"] == pytest.approx(np.mean([r.gate_shares[0] for r in recs]))
+    assert [g["success_rate"] for g in s["gates"]] == pytest.approx(np.mean([r.gate_shares for r in recs], 0))
+    plain = L.summarize([L.FrameRecord.from_dict({**r.to_dict(), "gate_shares": None}) for r in recs])
+    assert "expected_over_draws" not in plain      # single draws otherwise

@@ -174,7 +174,13 @@ def test_vote_context_gravity_from_the_attitude_and_its_noise():
                         points3d=st.points3d, image_size=st.image_size)
     exact = L.VoteContext(st.ground, 1.35).prior(q)
     assert np.allclose(exact.gravity_image, st.gravity_image) and exact.verifier is None
-    noisy = [L.VoteContext(st.ground, 1.35, gravity_noise_deg=2.0).prior(q, seed=s).gravity_image for s in (0, 0, 1)]
-    angle = np.degrees(np.arccos(np.clip(noisy[0] @ st.gravity_image, -1, 1)))
-    assert angle == pytest.approx(2.0, abs=1e-6)
-    assert np.array_equal(noisy[0], noisy[1]) and not np.allclose(noisy[0], noisy[2])
+    imu = L.VoteContext(st.ground, 1.35, imu_tilt_sigma_deg=2.0)
+    noisy = [imu.prior(q, seed=s).gravity_image for s in (0, 0, 1)]
+    assert np.array_equal(noisy[0], noisy[1]) and not np.allclose(noisy[0], noisy[2])   # seeded per image
+    # roll and pitch errors of 2 deg (1 sigma) each: a Rayleigh tilt, RMS 2 * sqrt(2) deg
+    tilts = []
+    for i in range(400):
+        q.image_id = f"image-{i}"
+        g = imu.prior(q).gravity_image
+        tilts.append(np.degrees(np.arccos(np.clip(g @ st.gravity_image, -1, 1))))
+    assert np.sqrt(np.mean(np.square(tilts))) == pytest.approx(2.0 * np.sqrt(2.0), rel=0.1)

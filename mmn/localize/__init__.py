@@ -8,6 +8,7 @@ correspondences by PnP inside RANSAC. The evaluation loop over a dataset is
 * :mod:`~mmn.localize.accuracy` pose errors (translation, geodesic, Euler-norm) and the gates.
 * :mod:`~mmn.localize.estimators` :func:`estimate_pose` (EPnP, MAGSAC++, vote); PnP frames.
 * :mod:`~mmn.localize.protocols` honest/paper/oracle/random matches; :class:`FrameRecord`.
+* :mod:`~mmn.localize.prior` the priors-only floor: a pose drawn from what an estimator is told.
 * :mod:`~mmn.localize.summary` records into metrics, Fig. 8 curves, a Table I-style table.
 * :mod:`~mmn.localize.settings` the no-ground-truth choices (:class:`LocalizationSettings`).
 * :mod:`~mmn.localize.sift_map` the traditional SIFT-map baseline.
@@ -27,11 +28,12 @@ from .protocols import (ALL_PROTOCOLS, build_correspondences, Correspondences, F
                         HONEST_PROTOCOLS, localize_frame, localize_query, mutual_mask,
                         ORACLE_PROTOCOLS, PROTOCOL_LABELS, PROTOCOLS, random_descriptors,
                         random_topk)
+from .prior import prior_poses, prior_record, PRIOR_DRAWS
 from .summary import (format_table, group_records, plot_success_curves, success_curve, summarize,
                       TABLE_COLUMNS)
 from .settings import DEFAULT_SETTINGS, get_settings, LocalizationSettings
 from .sift_map import build_sift_map, query_sift_descriptors, sift_map_topk, SiftMap, SiftMapConfig
-from .queries import localize_test_query, rig_camera_height, submap_ground, VoteContext
+from .queries import DEFAULT_IMU_TILT_SIGMA_DEG, localize_test_query, rig_camera_height, submap_ground, VoteContext
 from .synthetic import (synthetic_camera_pose, synthetic_correspondences, SYNTHETIC_IMAGE_SIZE,
                         SYNTHETIC_K, synthetic_query, synthetic_visible_points, SyntheticQuery)
 
@@ -39,6 +41,8 @@ __all__ = [
     # accuracy
     "PAPER_GATE", "GATES", "AUTHORS_EULER_GATE_RAD", "translation_error", "rotation_error_deg",
     "euler_norm_error", "pose_errors", "within_gate",
+    # prior
+    "prior_poses", "prior_record", "PRIOR_DRAWS", "DEFAULT_IMU_TILT_SIGMA_DEG",
     # estimators
     "ESTIMATORS", "PRIOR_ESTIMATORS", "MIN_CORRESPONDENCES", "FAILURES", "camera_pose_from_pnp",
     "pnp_pose_from_camera", "reprojection_residuals", "ransac_iterations_needed", "PoseResult",

@@ -7,7 +7,9 @@ retrieval result into labelled putative correspondences, :func:`localize_frame` 
 - ``paper``: the authors' oracle filter — only the ground-truth pairs whose true volume is among
   the patch's top-K; frames with fewer than 4 such pairs are *skipped* (not failed).
 - ``oracle``: every ground-truth pair (the pipeline's upper bound).
-- ``random``: the top-K of random descriptors (the lower bound).
+- ``random``: the top-K of random descriptors through the same estimator.
+- ``prior``: no correspondences at all, a pose drawn from the estimator's priors
+  (:mod:`mmn.localize.prior`): the true floor of every row.
 
 Also :func:`mutual_mask`, a no-ground-truth filter (mutual nearest neighbours).
 """
@@ -30,17 +32,18 @@ from .estimators import estimate_pose, ESTIMATORS, MIN_CORRESPONDENCES, PRIOR_ES
 PROTOCOLS = ("honest", "paper", "oracle", "random")
 #: Every protocol the evaluation driver runs: the four above and the traditional SIFT map baseline
 #: (its candidates come from SIFT descriptors, :func:`sift_map_topk`; otherwise as ``honest``).
-ALL_PROTOCOLS = PROTOCOLS + ("sift_map",)
+ALL_PROTOCOLS = PROTOCOLS + ("prior", "sift_map")
 #: Protocols that never use ground truth (the filters of :class:`LocalizationSettings` apply).
-HONEST_PROTOCOLS = ("honest", "random", "sift_map")
+HONEST_PROTOCOLS = ("honest", "random", "prior", "sift_map")
 #: Protocols that use ground truth to choose correspondences (labelled as such in every table).
 ORACLE_PROTOCOLS = ("paper", "oracle")
 PROTOCOL_LABELS = {
     "honest": "honest (all top-K candidates, no ground truth)",
     "paper": "paper protocol (oracle-filtered: true pairs within top-K)",
     "oracle": "oracle (all ground-truth pairs; upper bound)",
-    "random": "random descriptors (lower bound)",
-    "sift_map": "SIFT map (traditional baseline, honest)",
+    "random": "random descriptors (the same estimator, no descriptor information)",
+    "prior": "priors only (a pose drawn from what the estimator is told: the floor)",
+    "sift_map": "SIFT map (traditional baseline: mapping images at their INS poses, Lidar visibility)",
 }
 
 
@@ -239,7 +242,8 @@ class FrameRecord:
     keeps its pose and errors (for the failure analysis) but never counts as a success.
     ``time_s`` is the estimator's time (PnP + RANSAC + refinement). ``num_correct`` counts
     ground-truth-correct correspondences, ``num_correct_inliers`` correct ones among the inliers.
-    ``frame`` holds free metadata (traversal, submap, camera, timestamp...).
+    ``frame`` holds free metadata (traversal, submap, camera, timestamp...). ``gate_shares``
+    (``prior`` records only): the share of the priors' draws inside each of :data:`GATES`.
     """
 
     protocol: str
@@ -257,6 +261,7 @@ class FrameRecord:
     r_euler_rad: float | None = None
     time_s: float = 0.0
     T_world_camera: list | None = None
+    gate_shares: list | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

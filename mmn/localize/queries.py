@@ -21,10 +21,16 @@ from ..retrieval import pairwise_sq_distances, top_k
 from ..robotcar import G_CAMERA_IMAGE
 from ..utils import derive_seed, rng
 from .estimators import PRIOR_ESTIMATORS
+from .prior import prior_record
 from .protocols import (ALL_PROTOCOLS, build_correspondences, FrameRecord, HONEST_PROTOCOLS,
                         localize_frame, mutual_mask, random_descriptors)
 from .settings import get_settings, LocalizationSettings
 from .sift_map import query_sift_descriptors, sift_map_topk, SiftMap
+
+
+#: Roll and pitch error (1 sigma, degrees) of the simulated IMU that gives the vote estimator its up
+#: direction: a consumer-grade MEMS IMU's (the RobotCar's own INS is far better, ~0.05 deg).
+DEFAULT_IMU_TILT_SIGMA_DEG = 1.0
 
 
 def localize_test_query(query, patch_desc: np.ndarray, volume_desc: np.ndarray, *,
@@ -35,7 +41,8 @@ def localize_test_query(query, patch_desc: np.ndarray, volume_desc: np.ndarray, 
 
     Retrieval: top-K of the patch descriptors among the submap's volume descriptors (squared L2),
     the same for every protocol that uses it. ``sift_map`` is needed for the ``sift_map`` protocol,
-    ``vote`` (the submap's :class:`VoteContext`) for the ``vote`` estimator: the query's up
+    ``vote`` (the submap's :class:`VoteContext`) for the ``vote`` estimator (and its ``prior``
+    floor, :mod:`mmn.localize.prior`): the query's up
     direction comes from its INS attitude (roll and pitch only, what an IMU measures); with a match
     likelihood, ``honest`` and ``random`` poses are verified with every descriptor rank of their
     own descriptors, the other protocols by their inlier count.
@@ -57,6 +64,11 @@ def localize_test_query(query, patch_desc: np.ndarray, volume_desc: np.ndarray, 
         mask = mutual_mask(patch_desc, volume_desc, idx, cfg.mutual_k)
     out = []
     for protocol in protocols:
+        if protocol == "prior":          # no correspondences: a pose drawn from the priors
+            for est in estimators:
+                prior = vote.prior(query) if est in PRIOR_ESTIMATORS and vote is not None else None
+                out.append(prior_record(query, est, prior=prior, seed=seed, frame=meta))
+            continue
         if protocol == "sift_map":
             if sift_map is None:
                 raise ConfigError("the sift_map protocol needs a SiftMap (build_sift_map)")
@@ -94,23 +106,27 @@ class VoteContext:
     builder removed), ``camera_height_m`` the camera's height above the ground (measured on the
     mapping traversals, :func:`rig_camera_height`), ``likelihood`` the checkpoint's
     :class:`mmn.pose_voting.MatchLikelihood` (None: verify by inlier count).
-    ``gravity_noise_deg`` tilts each query's up direction by that angle about a random horizontal
-    axis (seeded per image): how an IMU's error would affect the estimator.
+    ``imu_tilt_sigma_deg``: the simulated IMU's error, the 1-sigma error of its roll and of its
+    pitch: each query's up direction is tilted about a random horizontal axis by a Rayleigh-distributed
+    angle of that scale (seeded per image). The default, :data:`DEFAULT_IMU_TILT_SIGMA_DEG`, is a
+    consumer-grade MEMS IMU's; 0 uses the INS attitude as it is.
     """
 
     ground: Any
     camera_height_m: float
     likelihood: Any = None
-    gravity_noise_deg: float = 0.0      # tilt the measured up direction this much (an IMU's error)
+    imu_tilt_sigma_deg: float = 0.0     # roll and pitch error (1 sigma each) of the simulated IMU
 
     def prior(self, query, patch_desc=None, volume_desc=None, random_key=None, seed: int = 0):
         """The :class:`mmn.pose_voting.VotePrior` of ``query``; a verifier from ``patch_desc`` (the
         query's descriptors) or from the random baseline's descriptors drawn with ``random_key``."""
         R_submap_image = np.asarray(query.T_submap_camera)[:3, :3] @ G_CAMERA_IMAGE[:3, :3]
         gravity = gravity_in_image(R_submap_image, self.ground.E[2])
-        if self.gravity_noise_deg:
-            axis = np.cross(gravity, rng(seed, "gravity-noise", query.image_id).normal(size=3))
-            axis *= math.radians(self.gravity_noise_deg) / np.linalg.norm(axis)
+        if self.imu_tilt_sigma_deg:
+            g = rng(seed, "imu-tilt", query.image_id)
+            axis = np.cross(gravity, g.normal(size=3))
+            tilt = math.radians(self.imu_tilt_sigma_deg) * float(np.linalg.norm(g.normal(size=2)))
+            axis *= tilt / np.linalg.norm(axis)
             gravity = rotation_from_axis_angle(axis) @ gravity
         verifier = None
         kp = query.keypoints[:, :2] if len(query.keypoints) else np.zeros((0, 2))

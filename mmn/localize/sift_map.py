@@ -53,7 +53,7 @@ class SiftMapConfig(Config):
     min_keypoints_in_view: int = 20     # a mapping image must see this many 3D keypoints
     max_depth_m: float = 40.0
     match_radius_px: float = 3.0        # nearest detected SIFT keypoint to the projection (paper's rule)
-    use_truth: bool = True              # register the mapping images with the true poses when known
+    use_truth: bool = False             # True: an idealised map, mapping images at their true poses
 
 
 def _sift_descriptors(grey: np.ndarray, kp: np.ndarray | None = None, mask=None, detector=None):
@@ -104,12 +104,13 @@ def build_sift_map(world, run: str, submap: int, points3d: np.ndarray, image_siz
     (the paper's correspondence rule). Visibility: the world's depth image when registered with the
     truth, else a z-buffer of the submap's Lidar points.
 
-    Registration (a decision, documented): with ``use_truth`` and a synthetic world the mapping
-    images are placed with their TRUE poses relative to the submap's true frame -- an idealised,
-    perfectly registered SIFT map (a real one is built from the same images by SfM, so its 2D-3D
-    associations are self-consistent; INS drift between traversals would otherwise blur the
-    association, making the baseline weaker than a real one). The query side stays honest: its
-    SIFT descriptors are matched to the map's with top-K, no ground truth.
+    Registration. By default the map is built from what a user has: the mapping traversals' INS
+    poses and the Lidar map's own points for visibility (a z-buffer), so INS drift between the
+    traversals blurs the association as it would for a user. With ``use_truth`` and a synthetic
+    world the mapping images are instead placed with their TRUE poses relative to the submap's
+    true frame and occluded with the world's depth images: an idealised, perfectly registered map
+    (an upper bound for the baseline, labelled ``registered="truth"``). The query side is honest
+    either way: its SIFT descriptors are matched to the map's with top-K, no ground truth.
     """
     cfg = config or SiftMapConfig()
     lmap = load_map(world.path / "maps" / run)

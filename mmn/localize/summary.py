@@ -37,6 +37,10 @@ def summarize(records: Iterable, gates: Sequence[tuple[float, float]] = GATES) -
     ``frames_with_4_correct(_rate)``: frames whose candidates hold at least 4 ground-truth-correct
     matches -- the most that any outlier filter or RANSAC could localise from these candidates
     (a diagnostic; the protocol itself never looks at ground truth).
+
+    ``prior`` records (each with the ``gate_shares`` of many draws from the priors) report the
+    expected success over those draws: ``success_rate`` and the gates' rates are the mean shares,
+    ``successes`` the expected count (rounded), ``expected_over_draws`` True.
     """
     recs = _records(records)
     n = len(recs)
@@ -73,6 +77,7 @@ def summarize(records: Iterable, gates: Sequence[tuple[float, float]] = GATES) -
         "success_rate_authors": _rate(((t <= PAPER_GATE[0]) & (e <= AUTHORS_EULER_GATE_RAD)).sum(), n),
         "gates": [{"t_m": g[0], "r_deg": g[1], "successes": int(within_gate(t, r, g).sum()),
                    "success_rate": _rate(within_gate(t, r, g).sum(), n)} for g in gates],
+        **{gate_key(g): _rate(within_gate(t, r, g).sum(), n) for g in gates[1:]},
         "median_t_m": _stat(np.median, t[localised & np.isfinite(t)]),
         "median_r_deg": _stat(np.median, r[localised & np.isfinite(r)]),
         "median_t_m_success": _stat(np.median, t[ok]),
@@ -89,7 +94,21 @@ def summarize(records: Iterable, gates: Sequence[tuple[float, float]] = GATES) -
         "mean_time_s": _stat(np.mean, times),
         "median_time_s": _stat(np.median, times),
     }
+    shares = [x.gate_shares for x in recs]
+    if n and all(s is not None and len(s) == len(GATES) for s in shares) and tuple(gates) == tuple(GATES):
+        mean = np.mean(np.array(shares, np.float64), axis=0)
+        out.update(expected_over_draws=True, successes=int(round(float(mean[0]) * n)),
+                   success_rate=float(mean[0]), success_rate_evaluated=float(mean[0]),
+                   success_rate_authors=None,
+                   gates=[{"t_m": g[0], "r_deg": g[1], "successes": int(round(float(m) * n)),
+                           "success_rate": float(m)} for g, m in zip(GATES, mean)],
+                   **{gate_key(g): float(m) for g, m in zip(GATES[1:], mean[1:])})
     return out
+
+
+def gate_key(gate: tuple[float, float]) -> str:
+    """The summary key of a gate's success rate: ``success_rate_5m_10deg`` for (5 m, 10 deg)."""
+    return f"success_rate_{gate[0]:g}m_{gate[1]:g}deg"
 
 
 def _common(recs, attr):
@@ -171,10 +190,11 @@ def plot_success_curves(records_by_label: Mapping[str, Iterable], t_max_m: float
 
 
 TABLE_COLUMNS = (("frames", "Frames", "d"), ("skipped", "Skipped", "d"),
-                 ("successes", "Successes", "d"), ("success_rate", "Success", "%"),
+                 ("successes", "Successes", "d"), ("success_rate", "10 m, 45°", "%"),
+                 ("success_rate_5m_10deg", "5 m, 10°", "%"), ("success_rate_2m_5deg", "2 m, 5°", "%"),
+                 ("success_rate_evaluated", "10 m, 45° of evaluated", "%"),
                  ("mean_t_m_success", "Avg T err (m)", ".2f"),
                  ("mean_r_deg_success", "Avg R err (deg)", ".2f"),
-                 ("mean_inliers_success", "Avg inliers", ".1f"),
                  ("median_t_m", "Median T (m)", ".2f"), ("median_r_deg", "Median R (deg)", ".2f"),
                  ("mean_time_s", "Time/frame (s)", ".3f"))
 
@@ -182,14 +202,18 @@ TABLE_COLUMNS = (("frames", "Frames", "d"), ("skipped", "Skipped", "d"),
 def format_table(summaries: Mapping[Any, Mapping[str, Any]], markdown: bool = True,
                  columns: Sequence[tuple[str, str, str]] = TABLE_COLUMNS) -> str:
     """A Table I-style table: one row per summary (key: a label or a tuple such as
-    ``(traversal, protocol)``), columns from :func:`summarize`. Averages are over successes at
-    (10 m, 45 deg), as in the paper; oracle protocols are marked with '*'."""
+    ``(traversal, protocol)``), columns from :func:`summarize`. Success rates are over all frames at
+    three gates, then over the evaluated frames (the paper protocol skips frames); averages are
+    over successes at (10 m, 45 deg), as in the paper; medians over every frame with a pose.
+    Oracle protocols are marked with '*', the priors-only floor (an expectation) with '~'."""
     header = ["", *[c[1] for c in columns]]
     rows = []
     for key, s in summaries.items():
         label = " / ".join(str(k) for k in key) if isinstance(key, tuple) else str(key)
         if s.get("protocol") in ORACLE_PROTOCOLS:
             label += " *"
+        if s.get("expected_over_draws"):
+            label += " ~"
         cells = [label]
         for name, _, fmt in columns:
             v = s.get(name)
@@ -200,7 +224,8 @@ def format_table(summaries: Mapping[Any, Mapping[str, Any]], markdown: bool = Tr
             else:
                 cells.append(format(v, fmt))
         rows.append(cells)
-    note = "* uses ground truth to choose correspondences (oracle)."
+    note = ("* uses ground truth to choose correspondences (oracle). ~ the priors alone: the expected "
+            "success of a pose drawn from what the estimator is told, no descriptor.")
     if markdown:
         rule = "|" + "|".join(["---"] + ["---:"] * len(columns)) + "|"
         lines = ["| " + " | ".join(header) + " |", rule]
