@@ -48,7 +48,8 @@ from pathlib import Path
 
 from . import configs, localize as L
 from .checkpoint import load_checkpoint, resolve_checkpoint
-from .evaluation import choose_stride, count_test_frames, evaluate, frames_per_test_submap, write_outputs
+from .evaluation import (add_cross_traversal_arguments, choose_stride, count_test_frames,
+                         cross_traversal_config, evaluate, frames_per_test_submap, write_outputs)
 from .dataset import resolve_dataset
 from .inputs import add_input_arguments, limit_threads, resolve_world
 from .pose_voting import checkpoint_likelihood, likelihood_path
@@ -69,8 +70,12 @@ def default_out(world_name: str) -> Path:
 def run_demo(preset: str = DEFAULT_PRESET, seed: int = 0, out=None, checkpoint=None, world_dir=None,
              dataset_dir=None, max_frames: int | None = DEFAULT_MAX_FRAMES, frame_stride: int | None = None,
              estimators=DEFAULT_ESTIMATORS, protocols=None, k: int | None = None, settings: str | None = None,
-             show_progress: bool | None = None, log=print) -> dict:
+             show_progress: bool | None = None, log=print,
+             cross_traversal: L.CrossTraversalConfig | None = L.CrossTraversalConfig()) -> dict:
     """Everything :mod:`mmn.demo` describes; returns the ``results.json`` content.
+
+    ``cross_traversal`` (default: the first mapping traversal's map, a 5 m position prior) also
+    localises the same query images in another drive's map; None: the paper's same-drive protocol only.
 
     The world is ``dataset_dir``'s, else ``world_dir``, else the ``preset`` world of ``seed``
     (generated if missing); ``out`` defaults to :func:`default_out` of that world's folder name.
@@ -104,7 +109,8 @@ def run_demo(preset: str = DEFAULT_PRESET, seed: int = 0, out=None, checkpoint=N
             f"fits one); verifying by inlier count")
     ev = evaluate(info.root, model, protocols=tuple(protocols or L.ALL_PROTOCOLS),
                   estimators=tuple(estimators), settings=settings, k=k, frame_stride=stride,
-                  cache_dir=out / "descriptors", show_progress=show_progress, likelihood=likelihood)
+                  cache_dir=out / "descriptors", show_progress=show_progress, likelihood=likelihood,
+                  cross_traversal=cross_traversal)
     ev.info["checkpoint"] = str(ckpt)
     ev.info["data_time_s"] = t_data
     ev.info["total_time_s"] = time.perf_counter() - t0
@@ -121,6 +127,11 @@ def run_demo(preset: str = DEFAULT_PRESET, seed: int = 0, out=None, checkpoint=N
                        if "oracle" in s and s["oracle"]["success_rate"] is not None else "")
             log(f"{e}: honest {100 * s['honest']['success_rate']:.1f} % at (10 m, 45 deg) beside its "
                 f"floors ({floors}){ceiling}")
+        if "cross_honest" in s:
+            cross = ev.info["cross_traversal"]
+            log(f"{e}, in another drive's map ({cross['map_run']}, submap from a position prior with "
+                f"{cross['position_sigma_m']:g} m error): honest {100 * s['cross_honest']['success_rate']:.1f} % "
+                f"beside its floor (priors alone {100 * s['cross_prior']['success_rate']:.1f} %)")
     rec = dict(zip(ev.recall["ks"], ev.recall["recall"]))
     ch = dict(zip(ev.recall["ks"], ev.recall["chance"]))
     log(f"\ntop-K recall of the ground-truth pairs: @1 {rec[1]:.3f} (chance {ch[1]:.3f}), "
@@ -162,6 +173,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     ap.add_argument("--localization-preset", dest="settings", default=None,
                     choices=configs.names("localization"), help="named localisation settings (default kit)")
     ap.add_argument("--settings", dest="settings", help=argparse.SUPPRESS)   # the name before
+    add_cross_traversal_arguments(ap, default_on=True)
     ap.add_argument("--no-progress", action="store_true", help="no progress bars")
     return ap
 
@@ -175,7 +187,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
              max_frames=None if args.all_frames else args.max_frames,
              frame_stride=1 if args.all_frames else args.frame_stride,
              estimators=tuple(e.strip() for e in args.estimator.split(",") if e.strip()),
-             k=args.k, settings=args.settings, show_progress=False if args.no_progress else None)
+             k=args.k, settings=args.settings, show_progress=False if args.no_progress else None,
+             cross_traversal=cross_traversal_config(args))
     return 0
 
 

@@ -35,12 +35,12 @@ from . import configs
 from .dataset import dataset_from_args, DatasetInfo
 from .errors import ConfigError
 from .inputs import add_input_arguments, limit_threads
-from .localize import (DEFAULT_IMU_TILT_SIGMA_DEG, ALL_PROTOCOLS, build_sift_map, estimator_config, format_table, FrameRecord,
+from .localize import (CROSS_PROTOCOLS, CrossTraversal, CrossTraversalConfig, DEFAULT_IMU_TILT_SIGMA_DEG, ALL_PROTOCOLS, build_sift_map, estimator_config, format_table, FrameRecord,
                        get_settings, group_records, LocalizationSettings, localize_test_query,
                        plot_success_curves, PRIOR_ESTIMATORS, rig_camera_height,
                        SiftMapConfig, submap_ground, summarize, VoteContext)
 from .pose_voting import checkpoint_likelihood, MatchLikelihood
-from .retrieval import (embed_test_data, evaluation_submaps, frames_per_submap, plot_recall_curves,
+from .retrieval import (embed_test_data, embed_volumes, evaluation_submaps, frames_per_submap, plot_recall_curves,
                         recall_curve)
 from .utils import atomic_path, json_default, progress, run_stage, write_json_atomic, write_text_atomic
 from .world import World
@@ -129,6 +129,11 @@ class Evaluation:
             out["prior row"] = ("camera centre uniform in the box of the submap's 3D keypoints, orientation "
                                 "uniform; no descriptor")
         out["oracle rows"] = "paper and oracle choose correspondences with ground truth (upper bounds)"
+        cross = self.info.get("cross_traversal")
+        if cross:
+            out["cross rows"] = (f"the map of another drive ({cross['map_run']}); its submap chosen by the "
+                                 f"query's INS/GPS position with a {cross['position_sigma_m']:g} m (1 sigma "
+                                 f"per axis) horizontal error; the same priors otherwise")
         return out
 
     def records_json(self) -> list[dict]:
@@ -136,7 +141,9 @@ class Evaluation:
 
 
 PROTOCOL_SHORT = {"honest": "honest", "paper": "paper (oracle-filtered)", "oracle": "oracle (GT pairs)",
-                  "random": "random descriptors", "prior": "priors only (floor)", "sift_map": "SIFT map"}
+                  "random": "random descriptors", "prior": "priors only (floor)", "sift_map": "SIFT map",
+                  "cross_honest": "honest, other drive's map", "cross_random": "random, other drive's map",
+                  "cross_prior": "priors only, other drive's map"}
 
 
 def _finite(o):
@@ -155,7 +162,8 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
              settings: str | LocalizationSettings | Mapping | None = None, k: int | None = None,
              frame_stride: int = 1, seed: int = 0, cache_dir=None, sift_map: SiftMapConfig | None = None,
              show_progress: bool | None = None, on_frame=None, likelihood=None,
-             imu_tilt_sigma_deg: float = DEFAULT_IMU_TILT_SIGMA_DEG) -> Evaluation:
+             imu_tilt_sigma_deg: float = DEFAULT_IMU_TILT_SIGMA_DEG,
+             cross_traversal: CrossTraversalConfig | None = None) -> Evaluation:
     """Localise every evaluated query image of the test data under every protocol and estimator.
 
     ``dataset_root``: a built dataset (:func:`mmn.dataset.ensure_dataset`); ``model``: a loaded
@@ -177,6 +185,11 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
     :func:`mmn.pose_voting.checkpoint_likelihood`) verifies its honest and random poses with every
     descriptor rank (None: by inlier count); ``imu_tilt_sigma_deg`` is the simulated IMU's roll and
     pitch error that the up direction carries (:class:`VoteContext`).
+
+    ``cross_traversal`` (a :class:`mmn.localize.CrossTraversalConfig`) also localises every evaluated
+    query in another drive's Lidar map, its submap chosen by a coarse position prior
+    (:mod:`mmn.localize.cross`): the ``cross_honest``, ``cross_random`` and ``cross_prior`` rows, on the
+    same frames.
     """
     import time as _time
 
@@ -193,6 +206,7 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
     world = World(info_ds.world_path) if "sift_map" in protocols else None
     use_vote = any(e in PRIOR_ESTIMATORS for e in estimators)
     vote_info = None
+    camera_height = None
     if likelihood is not None and not hasattr(likelihood, "log_lr"):
         likelihood = MatchLikelihood.load(likelihood)
     if use_vote:
@@ -207,10 +221,21 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
                      else "inlier count among the candidates (no match likelihood given)",
                      "likelihood": None if likelihood is None else likelihood.source,
                      "imu_tilt_sigma_deg": float(imu_tilt_sigma_deg)}
+    cross = None
+    if cross_traversal is not None:
+        mapping = [r for r in info_ds.meta["world"]["runs"] if r != info_ds.meta["world"].get("test_run")]
+        map_run = cross_traversal.map_run or mapping[0]
+        if map_run in {u[0] for u in units}:
+            raise ConfigError(f"the map traversal {map_run} is one of the evaluated traversals; "
+                              "localise in another drive's map")
+        cross = CrossTraversal(info_ds.world_path, cross_traversal, map_run, info_ds.config,
+                               model.config.num_points,
+                               lambda vols: embed_volumes(model, vols), camera_height_m=camera_height,
+                               likelihood=likelihood, imu_tilt_sigma_deg=imu_tilt_sigma_deg, seed=seed)
     t_start = _time.perf_counter()
     records: list[FrameRecord] = []
     done_submaps = []
-    timing = {"embed_s": 0.0, "sift_map_s": 0.0, "pnp_s": 0.0}
+    timing = {"embed_s": 0.0, "sift_map_s": 0.0, "pnp_s": 0.0, "cross_traversal_s": 0.0}
     frames_total = 0
     quiet = True if show_progress is False else None
     bar = progress(total=sum(len(range(0, n, int(frame_stride)))
@@ -235,6 +260,10 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
                                              estimators=estimators, settings=cfg, seed=seed,
                                              sift_map=smap, vote=vote)
             timing["pnp_s"] += sum(r.time_s for r in frame_recs)
+            if cross is not None:
+                t0 = _time.perf_counter()
+                frame_recs = frame_recs + cross.localize(q, pd, estimators=estimators, settings=cfg)
+                timing["cross_traversal_s"] += _time.perf_counter() - t0
             records.extend(frame_recs)
             bar.update(1)
             if on_frame is not None:
@@ -247,13 +276,38 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
             "traversal": traversal or info_ds.meta["world"].get("test_run"),
             "submaps": [[sd.run, sd.submap] for sd in done_submaps],
             "frames_total": frames_total, "frames_evaluated": evaluated, "frame_stride": int(frame_stride),
-            "protocols": list(protocols), "estimators": list(estimators), "settings": cfg.to_dict(),
+            "protocols": list(protocols) + (list(CROSS_PROTOCOLS) if cross is not None else []),
+            "estimators": list(estimators), "settings": cfg.to_dict(),
+            "cross_traversal": None if cross is None else cross.info(),
             "reference_pose": "INS pose of the query in the submap frame (as the paper)",
             "sift_map": asdict(sift_map or SiftMapConfig()) if "sift_map" in protocols else None,
             "vote": vote_info,
             "model": {"descriptor_dim": int(model.config.descriptor_dim), "preset": model.config.preset},
             "seed": int(seed), "time_s": _time.perf_counter() - t_start, "timing_s": timing}
     return Evaluation(records=records, recall=recall, info=info)
+
+
+def add_cross_traversal_arguments(ap, default_on: bool) -> None:
+    """``--cross-traversal`` (or ``--no-cross-traversal``), ``--map-run``, ``--position-sigma-m``."""
+    g = ap.add_argument_group("cross-traversal localisation (the same queries in another drive's map)")
+    if default_on:
+        g.add_argument("--no-cross-traversal", action="store_true",
+                       help="only the paper's same-drive protocol")
+    else:
+        g.add_argument("--cross-traversal", action="store_true",
+                       help="also localise every query in another drive's Lidar map")
+    defaults = CrossTraversalConfig()
+    g.add_argument("--map-run", default=defaults.map_run,
+                   help="the map traversal (default: the first mapping traversal)")
+    g.add_argument("--position-sigma-m", type=float, default=defaults.position_sigma_m,
+                   help="the coarse position prior's horizontal error, 1 sigma per axis "
+                        f"(default {defaults.position_sigma_m:g} m)")
+
+
+def cross_traversal_config(args) -> CrossTraversalConfig | None:
+    """The :class:`CrossTraversalConfig` of parsed arguments, or None when it is off."""
+    on = getattr(args, "cross_traversal", False) or not getattr(args, "no_cross_traversal", True)
+    return CrossTraversalConfig(map_run=args.map_run, position_sigma_m=args.position_sigma_m) if on else None
 
 
 def build_parser(prog: str | None = None):
@@ -274,6 +328,7 @@ def build_parser(prog: str | None = None):
     ap.add_argument("--localization-preset", dest="settings", default=None,
                     choices=configs.names("localization"), help="named localisation settings (default kit)")
     ap.add_argument("--settings", dest="settings", help=argparse.SUPPRESS)   # the name before
+    add_cross_traversal_arguments(ap, default_on=False)
     ap.add_argument("--traversal", default=None,
                     help="test traversal: default the held-out one; 'all', 'mapping' or a run name")
     ap.add_argument("--frame-stride", type=int, default=1, help="evaluate every n-th query image (default 1)")
@@ -300,7 +355,8 @@ def main(argv=None, prog: str | None = None) -> int:
     ev = evaluate(info.root, model, traversal=args.traversal, protocols=protocols, estimators=estimators,
                   settings=args.settings, k=args.k, frame_stride=args.frame_stride,
                   cache_dir=out / "descriptors", show_progress=False if args.no_progress else None,
-                  likelihood=likelihood, imu_tilt_sigma_deg=args.imu_tilt_sigma_deg)
+                  likelihood=likelihood, imu_tilt_sigma_deg=args.imu_tilt_sigma_deg,
+                  cross_traversal=cross_traversal_config(args))
     write_outputs(ev, out)
     for e in ev.estimators:
         print(f"\n{e}, top-{ev.info['settings']['k']}, {ev.info['frames_evaluated']} of "

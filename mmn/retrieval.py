@@ -139,6 +139,11 @@ def _embed(fn, data, dim: int, batch_size: int) -> np.ndarray:
     return np.asarray(fn(data, batch_size=batch_size), np.float32)
 
 
+def embed_volumes(model, volumes: np.ndarray, batch_size: int = 64) -> np.ndarray:
+    """(K, D) float32 descriptors of volumes (K, num_points, 3); (0, D) for none."""
+    return _embed(model.embed_volumes, volumes, int(model.config.descriptor_dim), batch_size)
+
+
 def embed_test_data(model, dataset_root, traversal: str | None = None, frame_stride: int = 1,
                     cache_dir=None, batch_size: int = 64, submaps=None, seed: int = 0,
                     show_progress: bool | None = None) -> Iterator[SubmapDescriptors]:

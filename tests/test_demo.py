@@ -63,7 +63,8 @@ def demo_run(info, checkpoint, tmp_path_factory):
 def test_results_json_shape(demo_run):
     out, results, log = demo_run
     on_disk = json.loads((out / "results.json").read_text())
-    assert set(on_disk["protocols"]) == {"honest", "paper", "oracle", "random", "prior", "sift_map"}
+    assert set(on_disk["protocols"]) == {"honest", "paper", "oracle", "random", "prior", "sift_map",
+                                         "cross_honest", "cross_random", "cross_prior"}
     frames = {s["frames"] for s in on_disk["protocols"].values()}
     assert len(frames) == 1                     # every protocol on the same frames
     n = frames.pop()
@@ -79,7 +80,7 @@ def test_results_json_shape(demo_run):
     assert f"evaluating {n} of" in log
     records = json.loads((out / "records.json").read_text())
     assert on_disk["estimator"] == "vote" and set(on_disk["by_estimator"]) == set(demo.DEFAULT_ESTIMATORS)
-    assert len(records) == 6 * n * len(demo.DEFAULT_ESTIMATORS)
+    assert len(records) == 9 * n * len(demo.DEFAULT_ESTIMATORS)
     assert not list(out.glob(".*.tmp*"))        # nothing half-written
     # frames whose top-K candidates hold >= 4 correct matches, from the records
     honest = on_disk["protocols"]["honest"]
@@ -308,3 +309,63 @@ def test_honest_outputs_do_not_depend_on_ground_truth(info, checkpoint, tmp_path
     for a, b in zip(with_truth, blind):
         assert honest_part(a) == honest_part(b), (a.protocol, a.estimator, a.frame)
     assert any(r.num_correct for r in with_truth) and not any(r.num_correct for r in blind)
+
+
+def test_cross_traversal_localises_in_another_drives_map(info, checkpoint):
+    """The held-out queries in a mapping traversal's map: the submap chosen by a noisy position
+    prior, the reference pose consistent with that map's points, no ground truth used."""
+    from mmn.geometry import invert_se3
+    from mmn.lidar_map import load_map
+    from mmn.robotcar import G_CAMERA_IMAGE
+
+    model, _ = C.load_checkpoint(checkpoint)
+    world_runs = info.meta["world"]["runs"]
+    test_run = info.meta["world"]["test_run"]
+    map_run = [r for r in world_runs if r != test_run][0]
+    cross = L.CrossTraversal(info.world_path, L.CrossTraversalConfig(position_sigma_m=5.0), map_run,
+                             info.config, model.config.num_points, lambda v: np.zeros((len(v), 8), np.float32))
+    queries = list(D.load_test_queries(info.root, num_points=model.config.num_points,
+                                       submaps=[(test_run, 0), (test_run, 1)]))
+    qmap = load_map(info.world_path / "maps" / test_run)
+    checked = 0
+    for q in queries[::6]:
+        entry = qmap.submaps[q.submap]
+        T_ned_ins = np.asarray(entry["origin"]) @ q.T_submap_camera
+        T_ned_true = np.asarray(entry["origin_true"]) @ q.T_submap_camera_true
+        prior = L.position_prior(T_ned_ins, 5.0, 0, q.image_id)
+        submap, track_m = L.choose_submap(prior, cross.map.tracks)
+        assert track_m < 30.0                                   # the map drive passed near the prior
+        db = cross.map.database(submap)
+        rt, reference = L.retarget_query(q, db, T_ned_ins, T_ned_true)
+        assert reference == "truth" and len(rt.gt_pairs) == 0 and not np.isfinite(rt.points3d_true).any()
+        # the query's true pairs, moved into the map drive's submap, land on that map's points
+        # and project onto their keypoints through the reference pose
+        gt = np.asarray(q.gt_pairs, np.int64).reshape(-1, 2)
+        if not len(gt) or not len(db.points3d):
+            continue
+        X_ned = q.points3d_true[gt[:, 1]] @ np.asarray(entry["origin_true"])[:3, :3].T + \
+            np.asarray(entry["origin_true"])[:3, 3]
+        T_map_ned = invert_se3(np.asarray(db.origin_true))
+        X_map = X_ned @ T_map_ned[:3, :3].T + T_map_ned[:3, 3]
+        d = np.linalg.norm(X_map[:, None] - db.points3d[None], axis=2).min(1)
+        near = d < 0.15
+        if near.sum() < 3:
+            continue
+        T_image_map = invert_se3(rt.T_submap_camera @ G_CAMERA_IMAGE)
+        p = X_map[near] @ T_image_map[:3, :3].T + T_image_map[:3, 3]
+        uv = p[:, :2] / p[:, 2:3] * [q.K[0, 0], q.K[1, 1]] + [q.K[0, 2], q.K[1, 2]]
+        assert np.median(np.linalg.norm(uv - q.keypoints[gt[near, 0], :2], axis=1)) < 3.0
+        checked += 1
+    assert checked >= 2
+    # through the evaluation: the cross rows on the same frames, with their floor
+    ev = E.evaluate(info.root, model, protocols=("honest", "prior"), estimators=("vote",), settings=FAST,
+                    frame_stride=16, show_progress=False, cross_traversal=L.CrossTraversalConfig())
+    s = ev.summaries("vote")
+    assert set(L.CROSS_PROTOCOLS) <= set(s) and s["cross_honest"]["frames"] == s["honest"]["frames"]
+    assert s["cross_prior"]["expected_over_draws"]
+    recs = ev.select("cross_honest", "vote")
+    assert all(r.frame["map_run"] == map_run and not r.num_correct for r in recs)   # no pairs: no truth
+    assert ev.info["cross_traversal"]["map_run"] == map_run and "cross rows" in ev.assumptions("vote")
+    with pytest.raises(ConfigError):
+        E.evaluate(info.root, model, traversal="all", estimators=("vote",), frame_stride=64, show_progress=False,
+                   cross_traversal=L.CrossTraversalConfig(map_run=map_run))

@@ -13,6 +13,7 @@ correspondences by PnP inside RANSAC. The evaluation loop over a dataset is
 * :mod:`~mmn.localize.settings` the no-ground-truth choices (:class:`LocalizationSettings`).
 * :mod:`~mmn.localize.sift_map` the traditional SIFT-map baseline.
 * :mod:`~mmn.localize.queries` a dataset's test query through every protocol; vote context.
+* :mod:`~mmn.localize.cross` the same queries in another drive's map (a coarse position prior).
 * :mod:`~mmn.localize.synthetic` synthetic frames with a known pose (tests, benchmarks, 06).
 """
 
@@ -24,7 +25,7 @@ from .estimators import (camera_pose_from_pnp, estimate_pose, estimator_config, 
                          FAILURES, MIN_CORRESPONDENCES, pnp_pose_from_camera, PoseResult,
                          PRIOR_ESTIMATORS, ransac_iterations_needed, reprojection_residuals,
                          vote_config)
-from .protocols import (ALL_PROTOCOLS, build_correspondences, Correspondences, FrameRecord,
+from .protocols import (ALL_PROTOCOLS, CROSS_PROTOCOLS, build_correspondences, Correspondences, FrameRecord,
                         HONEST_PROTOCOLS, localize_frame, localize_query, mutual_mask,
                         ORACLE_PROTOCOLS, PROTOCOL_LABELS, PROTOCOLS, random_descriptors,
                         random_topk)
@@ -34,6 +35,8 @@ from .summary import (format_table, group_records, plot_success_curves, success_
 from .settings import DEFAULT_SETTINGS, get_settings, LocalizationSettings
 from .sift_map import build_sift_map, query_sift_descriptors, sift_map_topk, SiftMap, SiftMapConfig
 from .queries import DEFAULT_IMU_TILT_SIGMA_DEG, localize_test_query, rig_camera_height, submap_ground, VoteContext
+from .cross import (choose_submap, CrossTraversal, CrossTraversalConfig, map_database, MapSubmap,
+                    MapTraversal, position_prior, retarget_query)
 from .synthetic import (synthetic_camera_pose, synthetic_correspondences, SYNTHETIC_IMAGE_SIZE,
                         SYNTHETIC_K, synthetic_query, synthetic_visible_points, SyntheticQuery)
 
@@ -41,6 +44,9 @@ __all__ = [
     # accuracy
     "PAPER_GATE", "GATES", "AUTHORS_EULER_GATE_RAD", "translation_error", "rotation_error_deg",
     "euler_norm_error", "pose_errors", "within_gate",
+    # cross-traversal
+    "CrossTraversal", "CrossTraversalConfig", "MapTraversal", "MapSubmap", "map_database",
+    "choose_submap", "position_prior", "retarget_query", "CROSS_PROTOCOLS",
     # prior
     "prior_poses", "prior_record", "PRIOR_DRAWS", "DEFAULT_IMU_TILT_SIGMA_DEG",
     # estimators

@@ -33,8 +33,10 @@ PROTOCOLS = ("honest", "paper", "oracle", "random")
 #: Every protocol the evaluation driver runs: the four above and the traditional SIFT map baseline
 #: (its candidates come from SIFT descriptors, :func:`sift_map_topk`; otherwise as ``honest``).
 ALL_PROTOCOLS = PROTOCOLS + ("prior", "sift_map")
+#: The same query images localised in another drive's map (:mod:`mmn.localize.cross`).
+CROSS_PROTOCOLS = ("cross_honest", "cross_random", "cross_prior")
 #: Protocols that never use ground truth (the filters of :class:`LocalizationSettings` apply).
-HONEST_PROTOCOLS = ("honest", "random", "prior", "sift_map")
+HONEST_PROTOCOLS = ("honest", "random", "prior", "sift_map") + CROSS_PROTOCOLS
 #: Protocols that use ground truth to choose correspondences (labelled as such in every table).
 ORACLE_PROTOCOLS = ("paper", "oracle")
 PROTOCOL_LABELS = {
@@ -44,6 +46,9 @@ PROTOCOL_LABELS = {
     "random": "random descriptors (the same estimator, no descriptor information)",
     "prior": "priors only (a pose drawn from what the estimator is told: the floor)",
     "sift_map": "SIFT map (traditional baseline: mapping images at their INS poses, Lidar visibility)",
+    "cross_honest": "honest, in another drive's map (submap from a coarse position prior)",
+    "cross_random": "random descriptors, in another drive's map",
+    "cross_prior": "priors only, in another drive's map (the floor)",
 }
 
 

@@ -66,7 +66,7 @@ def localize_test_query(query, patch_desc: np.ndarray, volume_desc: np.ndarray, 
     for protocol in protocols:
         if protocol == "prior":          # no correspondences: a pose drawn from the priors
             for est in estimators:
-                prior = vote.prior(query) if est in PRIOR_ESTIMATORS and vote is not None else None
+                prior = vote.prior(query, seed=seed) if est in PRIOR_ESTIMATORS and vote is not None else None
                 out.append(prior_record(query, est, prior=prior, seed=seed, frame=meta))
             continue
         if protocol == "sift_map":
@@ -109,19 +109,26 @@ class VoteContext:
     ``imu_tilt_sigma_deg``: the simulated IMU's error, the 1-sigma error of its roll and of its
     pitch: each query's up direction is tilted about a random horizontal axis by a Rayleigh-distributed
     angle of that scale (seeded per image). The default, :data:`DEFAULT_IMU_TILT_SIGMA_DEG`, is a
-    consumer-grade MEMS IMU's; 0 uses the INS attitude as it is.
+    consumer-grade MEMS IMU's; 0 uses the INS attitude as it is. ``gravity_source``: the
+    (R_submap_image, up) pair the up direction is measured from when the query is localised in
+    another drive's submap (its own INS attitude and its own submap's up; None: the query's pose
+    and this submap's up).
     """
 
     ground: Any
     camera_height_m: float
     likelihood: Any = None
     imu_tilt_sigma_deg: float = 0.0     # roll and pitch error (1 sigma each) of the simulated IMU
+    gravity_source: tuple | None = None
 
     def prior(self, query, patch_desc=None, volume_desc=None, random_key=None, seed: int = 0):
         """The :class:`mmn.pose_voting.VotePrior` of ``query``; a verifier from ``patch_desc`` (the
         query's descriptors) or from the random baseline's descriptors drawn with ``random_key``."""
-        R_submap_image = np.asarray(query.T_submap_camera)[:3, :3] @ G_CAMERA_IMAGE[:3, :3]
-        gravity = gravity_in_image(R_submap_image, self.ground.E[2])
+        if self.gravity_source is None:
+            R_submap_image = np.asarray(query.T_submap_camera)[:3, :3] @ G_CAMERA_IMAGE[:3, :3]
+            gravity = gravity_in_image(R_submap_image, self.ground.E[2])
+        else:
+            gravity = gravity_in_image(*self.gravity_source)
         if self.imu_tilt_sigma_deg:
             g = rng(seed, "imu-tilt", query.image_id)
             axis = np.cross(gravity, g.normal(size=3))
