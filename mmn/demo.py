@@ -144,7 +144,9 @@ def run_demo(preset: str = DEFAULT_PRESET, seed: int = 0, out=None, checkpoint=N
             f"scores poses with every descriptor rank)")
     if ev.info.get("vote"):
         v = ev.info["vote"]
-        log(f"vote estimator priors: up direction from the query's INS roll and pitch; camera "
+        imu = f" with a simulated IMU's {v['imu_tilt_sigma_deg']:g} deg error (1 sigma each)" \
+            if v.get("imu_tilt_sigma_deg") else ""
+        log(f"vote estimator priors: up direction from the query's INS roll and pitch{imu}; camera "
             f"{v['camera_height_m']:.2f} m above the map's ground (measured on {', '.join(v['camera_height_from'])})")
     log(f"[demo] wrote {out / 'results.json'} and figures in {time.perf_counter() - t0:.0f} s")
     return results

@@ -594,7 +594,7 @@ def analyze(dataset, checkpoint=None, *, model=None, descriptors: Iterable | Non
     (or one after ``mmn evaluate`` with the same cache and stride) only localises; pass the
     stride the descriptors were made with, it is recorded in the report. ``settings``: the
     evaluation's localisation settings (``"default"``: :data:`mmn.localize.DEFAULT_SETTINGS`; a
-    name of :data:`mmn.localize.SETTINGS`; None: plain top-``k``), so the analysed poses are the
+    registered name (``mmn.configs.names("localization")``); None: plain top-``k``), so the analysed poses are the
     ones the evaluation reports; ``k`` overrides its K. ``estimator_options`` override
     :data:`mmn.localize.ESTIMATORS` ``[estimator]``.
 

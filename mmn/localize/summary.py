@@ -40,7 +40,8 @@ def summarize(records: Iterable, gates: Sequence[tuple[float, float]] = GATES) -
 
     ``prior`` records (each with the ``gate_shares`` of many draws from the priors) report the
     expected success over those draws: ``success_rate`` and the gates' rates are the mean shares,
-    ``successes`` the expected count (rounded), ``expected_over_draws`` True.
+    ``successes`` the expected count (rounded), ``expected_over_draws`` True; the averages over
+    successes are None (one draw per frame cannot give them).
     """
     recs = _records(records)
     n = len(recs)
@@ -99,7 +100,9 @@ def summarize(records: Iterable, gates: Sequence[tuple[float, float]] = GATES) -
         mean = np.mean(np.array(shares, np.float64), axis=0)
         out.update(expected_over_draws=True, successes=int(round(float(mean[0]) * n)),
                    success_rate=float(mean[0]), success_rate_evaluated=float(mean[0]),
-                   success_rate_authors=None,
+                   success_rate_authors=None, mean_t_m_success=None, mean_r_deg_success=None,
+                   median_t_m_success=None, median_r_deg_success=None, mean_r_euler_deg_success=None,
+                   mean_inliers_success=None,
                    gates=[{"t_m": g[0], "r_deg": g[1], "successes": int(round(float(m) * n)),
                            "success_rate": float(m)} for g, m in zip(GATES, mean)],
                    **{gate_key(g): float(m) for g, m in zip(GATES[1:], mean[1:])})
