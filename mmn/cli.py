@@ -20,7 +20,7 @@ STAGES = {
     "dataset": ("mmn.dataset", "mine 2D-3D correspondences and write the patch dataset"),
     "train": ("mmn.train", "train 2D3D-MatchNet (single process or torchrun)"),
     "evaluate": ("mmn.evaluation", "top-K recall and camera localisation on the held-out data"),
-    "calibrate": ("mmn.calibration", "fit a checkpoint's match likelihood for the vote estimator"),
+    "calibrate": ("mmn.calibration", "fit a match likelihood (a checkpoint's, or --sift-map the SIFT map's) for the vote estimator"),
     "demo": ("mmn.demo", "the whole pipeline on one world, end to end"),
     "failures": ("mmn.failures", "failure analysis of the localisation (per class, per cause, Fig. 9)"),
     "exercises": ("mmn.exercises", "strip notebook solutions for students, or check a notebook"),

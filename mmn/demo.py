@@ -17,7 +17,9 @@ Steps (each resumable, so a second run only re-evaluates):
    both protocols -- ``honest`` (all top-K candidates, no ground truth) and ``paper`` (the authors'
    oracle filter) -- and every baseline (``oracle``, ``random``, ``sift_map``), all on the same
    frames, with two estimators: ``vote`` (gravity-aware pose voting, :mod:`mmn.pose_voting`, with
-   the match likelihood beside the checkpoint) and ``magsac`` (PnP inside RANSAC).
+   the match likelihood beside the checkpoint, and the SIFT map's own beside it) and ``magsac`` (PnP
+   inside RANSAC). The frames are localised in worker processes (one per core, at most 2) while
+   the next submap is embedded.
 
 It prints a Table I-style table and writes, atomically, into ``--out`` (default
 ``runs/demo-<world folder name>`` under the current folder, e.g. ``runs/demo-small-seed0``):
@@ -107,6 +109,11 @@ def run_demo(preset: str = DEFAULT_PRESET, seed: int = 0, out=None, checkpoint=N
         log(f"[demo] vote estimator: match likelihood {likelihood_path(ckpt)}" if likelihood is not None else
             f"[demo] vote estimator: no match likelihood beside the checkpoint (python -m mmn calibrate "
             f"fits one); verifying by inlier count")
+        sift_lik = L.find_sift_map_likelihood(info.root)
+        log(f"[demo] vote estimator, SIFT map baseline: its own match likelihood, fitted on "
+            f"{Path(sift_lik.source.get('world', '?')).name}'s validation slice" if sift_lik is not None else
+            "[demo] vote estimator, SIFT map baseline: no SIFT map likelihood (python -m mmn calibrate "
+            "--sift-map fits one); verifying by inlier count")
     ev = evaluate(info.root, model, protocols=tuple(protocols or L.ALL_PROTOCOLS),
                   estimators=tuple(estimators), settings=settings, k=k, frame_stride=stride,
                   cache_dir=out / "descriptors", show_progress=show_progress, likelihood=likelihood,

@@ -20,6 +20,8 @@ Example:
 from __future__ import annotations
 
 import argparse
+import contextlib
+import dataclasses
 import json
 import math
 import os
@@ -35,14 +37,17 @@ from . import configs
 from .dataset import dataset_from_args, DatasetInfo
 from .errors import ConfigError
 from .inputs import add_input_arguments, limit_threads
-from .localize import (CROSS_PROTOCOLS, CrossTraversal, CrossTraversalConfig, DEFAULT_IMU_TILT_SIGMA_DEG, ALL_PROTOCOLS, build_sift_map, estimator_config, format_table, FrameRecord,
-                       get_settings, group_records, LocalizationSettings, localize_test_query,
+from .localize import (ALL_PROTOCOLS, build_sift_map, CROSS_PROTOCOLS, CrossTraversal, CrossTraversalConfig,
+                       DEFAULT_IMU_TILT_SIGMA_DEG, estimator_config, format_table, FrameRecord,
+                       get_settings, group_records, LocalizationSettings, localize_cross_plan, localize_test_query,
                        plot_success_curves, PRIOR_ESTIMATORS, rig_camera_height,
                        SiftMapConfig, submap_ground, summarize, VoteContext)
+from .localize.sift_map import find_sift_map_likelihood
 from .pose_voting import checkpoint_likelihood, MatchLikelihood
 from .retrieval import (embed_test_data, embed_volumes, evaluation_submaps, frames_per_submap, plot_recall_curves,
                         recall_curve)
-from .utils import atomic_path, json_default, progress, run_stage, write_json_atomic, write_text_atomic
+from .utils import (atomic_path, json_default, progress, run_stage, temporary_environ, write_json_atomic,
+                    write_text_atomic)
 from .world import World
 
 
@@ -163,7 +168,8 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
              frame_stride: int = 1, seed: int = 0, cache_dir=None, sift_map: SiftMapConfig | None = None,
              show_progress: bool | None = None, on_frame=None, likelihood=None,
              imu_tilt_sigma_deg: float = DEFAULT_IMU_TILT_SIGMA_DEG,
-             cross_traversal: CrossTraversalConfig | None = None) -> Evaluation:
+             cross_traversal: CrossTraversalConfig | None = None, sift_likelihood: Any = "auto",
+             workers: int | None = None) -> Evaluation:
     """Localise every evaluated query image of the test data under every protocol and estimator.
 
     ``dataset_root``: a built dataset (:func:`mmn.dataset.ensure_dataset`); ``model``: a loaded
@@ -184,7 +190,15 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
     :class:`mmn.pose_voting.MatchLikelihood` or its JSON file, e.g. the checkpoint's
     :func:`mmn.pose_voting.checkpoint_likelihood`) verifies its honest and random poses with every
     descriptor rank (None: by inlier count); ``imu_tilt_sigma_deg`` is the simulated IMU's roll and
-    pitch error that the up direction carries (:class:`VoteContext`).
+    pitch error that the up direction carries (:class:`VoteContext`). ``sift_likelihood`` verifies the
+    ``sift_map`` protocol's vote poses the same way with the SIFT map's own likelihood, fitted on
+    the validation slice: ``"auto"`` the dataset's or the shipped one
+    (:func:`mmn.localize.sift_map.find_sift_map_likelihood`), a likelihood or its file, or None
+    (inlier count).
+
+    ``workers`` processes localise the frames (:func:`resolve_workers`; None: one per core, at most
+    2), a submap at a time, while this process embeds the next submap; the records are the same
+    for any number of workers (every random draw is seeded per image).
 
     ``cross_traversal`` (a :class:`mmn.localize.CrossTraversalConfig`) also localises every evaluated
     query in another drive's Lidar map, its submap chosen by a coarse position prior
@@ -203,12 +217,16 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
         estimator_config(e)
     info_ds = DatasetInfo(dataset_root)
     units = evaluation_submaps(dataset_root, traversal)
-    world = World(info_ds.world_path) if "sift_map" in protocols else None
     use_vote = any(e in PRIOR_ESTIMATORS for e in estimators)
     vote_info = None
     camera_height = None
     if likelihood is not None and not hasattr(likelihood, "log_lr"):
         likelihood = MatchLikelihood.load(likelihood)
+    if sift_likelihood == "auto":
+        sift_likelihood = (find_sift_map_likelihood(info_ds.root, sift_map)
+                           if use_vote and "sift_map" in protocols else None)
+    elif sift_likelihood is not None and not hasattr(sift_likelihood, "log_lr"):
+        sift_likelihood = MatchLikelihood.load(sift_likelihood)
     if use_vote:
         test_run = info_ds.meta["world"].get("test_run")
         mapping_runs = [r for r in info_ds.meta["world"]["runs"] if r not in {u[0] for u in units}] or \
@@ -216,10 +234,9 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
         camera_height = rig_camera_height(info_ds.world_path, mapping_runs)
         vote_info = {"camera_height_m": camera_height, "camera_height_from": mapping_runs[:1],
                      "gravity": "the query's INS roll and pitch (no heading, no position)",
-                     "verification": ("match likelihood of every descriptor rank (honest, random); inlier "
-                                      "count (paper, oracle, sift_map)") if likelihood is not None
-                     else "inlier count among the candidates (no match likelihood given)",
+                     "verification": _verification(likelihood, sift_likelihood),
                      "likelihood": None if likelihood is None else likelihood.source,
+                     "sift_map_likelihood": None if sift_likelihood is None else sift_likelihood.source,
                      "imu_tilt_sigma_deg": float(imu_tilt_sigma_deg)}
     cross = None
     if cross_traversal is not None:
@@ -235,40 +252,55 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
     t_start = _time.perf_counter()
     records: list[FrameRecord] = []
     done_submaps = []
-    timing = {"embed_s": 0.0, "sift_map_s": 0.0, "pnp_s": 0.0, "cross_traversal_s": 0.0}
+    timing = {"embed_s": 0.0, "sift_map_s": 0.0, "pnp_s": 0.0, "cross_traversal_s": 0.0,
+              "cross_embed_s": 0.0}
     frames_total = 0
     quiet = True if show_progress is False else None
     bar = progress(total=sum(len(range(0, n, int(frame_stride)))
                              for n in frames_per_submap(dataset_root, units)),
                    desc="localising query images", unit="image", disable=quiet)
-    t_embed = _time.perf_counter()
-    for sd in embed_test_data(model, dataset_root, submaps=units, frame_stride=frame_stride,
-                              cache_dir=cache_dir, seed=seed, show_progress=False):
-        timing["embed_s"] += _time.perf_counter() - t_embed
-        done_submaps.append(sd)
-        frames_total += sd.frames_total
-        smap = None
-        if "sift_map" in protocols:
-            t0 = _time.perf_counter()
-            smap = build_sift_map(world, sd.run, sd.submap, sd.points3d, sd.queries[0].image_size,
-                                  sd.queries[0].points3d_true, config=sift_map)
-            timing["sift_map_s"] += _time.perf_counter() - t0
-        vote = (VoteContext(submap_ground(info_ds.world_path, sd.run, sd.submap), camera_height, likelihood,
-                            imu_tilt_sigma_deg) if use_vote else None)
-        for q, pd in zip(sd.queries, sd.patch_desc):
-            frame_recs = localize_test_query(q, pd, sd.volume_desc, protocols=protocols,
-                                             estimators=estimators, settings=cfg, seed=seed,
-                                             sift_map=smap, vote=vote)
-            timing["pnp_s"] += sum(r.time_s for r in frame_recs)
-            if cross is not None:
-                t0 = _time.perf_counter()
-                frame_recs = frame_recs + cross.localize(q, pd, estimators=estimators, settings=cfg)
-                timing["cross_traversal_s"] += _time.perf_counter() - t0
+    n_workers = resolve_workers(workers, len(units))
+
+    def finished(result: dict) -> None:
+        for key in ("sift_map_s", "pnp_s", "cross_traversal_s"):
+            timing[key] += result[key]
+        for frame_recs in result["records"]:
             records.extend(frame_recs)
             bar.update(1)
             if on_frame is not None:
                 on_frame(frame_recs)
+
+    with _frame_pool(n_workers) as pool:
+        pending: list = []                      # in submission order, so records keep the serial order
         t_embed = _time.perf_counter()
+        for sd in embed_test_data(model, dataset_root, submaps=units, frame_stride=frame_stride,
+                                  cache_dir=cache_dir, seed=seed, show_progress=False):
+            timing["embed_s"] += _time.perf_counter() - t_embed
+            done_submaps.append(sd)
+            frames_total += sd.frames_total
+            t0 = _time.perf_counter()
+            plans = [cross.plan(q) for q in sd.queries] if cross is not None else None
+            timing["cross_embed_s"] += _time.perf_counter() - t0
+            first = sd.queries[0]
+            task = {"queries": [dataclasses.replace(q, volumes=None) for q in sd.queries],
+                    "patch_desc": sd.patch_desc, "volume_desc": sd.volume_desc, "protocols": protocols,
+                    "estimators": estimators, "settings": cfg, "seed": seed, "cross_plans": plans,
+                    "vote": (VoteContext(submap_ground(info_ds.world_path, sd.run, sd.submap), camera_height,
+                                         likelihood, imu_tilt_sigma_deg, sift_likelihood=sift_likelihood)
+                             if use_vote else None),
+                    "sift_map": None if "sift_map" not in protocols else {
+                        "world": str(info_ds.world_path), "run": sd.run, "submap": sd.submap,
+                        "points3d": sd.points3d, "image_size": first.image_size,
+                        "points3d_true": first.points3d_true, "config": sift_map or SiftMapConfig()}}
+            if pool is None:
+                finished(localize_submap_frames(task))
+            else:
+                pending.append(pool.submit(localize_submap_frames, task))
+                while pending and pending[0].done():
+                    finished(pending.pop(0).result())
+            t_embed = _time.perf_counter()
+        for fut in pending:
+            finished(fut.result())
     bar.close()
     recall = recall_curve(done_submaps)
     evaluated = sum(len(sd.queries) for sd in done_submaps)
@@ -283,8 +315,86 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
             "sift_map": asdict(sift_map or SiftMapConfig()) if "sift_map" in protocols else None,
             "vote": vote_info,
             "model": {"descriptor_dim": int(model.config.descriptor_dim), "preset": model.config.preset},
-            "seed": int(seed), "time_s": _time.perf_counter() - t_start, "timing_s": timing}
+            "seed": int(seed), "workers": n_workers, "time_s": _time.perf_counter() - t_start,
+            "timing_s": timing}
     return Evaluation(records=records, recall=recall, info=info)
+
+
+def resolve_workers(workers: int | None, num_submaps: int) -> int:
+    """Worker processes for the per-frame localisation: ``workers`` (None: one per CPU core, at most
+    2 here), never more than submaps; 1 localises in this process."""
+    if workers is None:
+        workers = min(2, os.cpu_count() or 1)
+    if int(workers) < 1:
+        raise ConfigError(f"workers must be >= 1, got {workers}")
+    return max(1, min(int(workers), int(num_submaps)))
+
+
+@contextlib.contextmanager
+def _frame_pool(workers: int):
+    """A process pool of ``workers`` single-threaded processes (None for 1: localise inline)."""
+    if workers <= 1:
+        yield None
+        return
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    env = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "MMN_THREADS": "1"}
+    with temporary_environ(env), cf.ProcessPoolExecutor(
+            workers, mp_context=mp.get_context("spawn"), initializer=_frame_worker_init) as pool:
+        yield pool
+
+
+def _frame_worker_init() -> None:
+    import cv2
+
+    cv2.setNumThreads(1)
+
+
+def localize_submap_frames(task: dict) -> dict:
+    """One test submap's evaluated frames through every protocol and estimator, in a worker process
+    of :func:`evaluate` or inline (the same code either way, so the records are the same): its SIFT
+    map is built first when the ``sift_map`` protocol runs, then each query is localised in its own
+    submap and, with a cross-traversal plan, in the map traversal's.
+
+    Returns:
+        ``{"records": [[FrameRecord, ...] per query], "sift_map_s", "pnp_s", "cross_traversal_s"}``.
+    """
+    import time as _time
+
+    smap, sift_s = None, 0.0
+    if task["sift_map"] is not None:
+        c = task["sift_map"]
+        t0 = _time.perf_counter()
+        smap = build_sift_map(World(c["world"]), c["run"], c["submap"], c["points3d"], c["image_size"],
+                              c["points3d_true"], config=c["config"])
+        sift_s = _time.perf_counter() - t0
+    out, pnp_s, cross_s = [], 0.0, 0.0
+    plans = task["cross_plans"] or [None] * len(task["queries"])
+    for q, pd, plan in zip(task["queries"], task["patch_desc"], plans):
+        frame_recs = localize_test_query(q, pd, task["volume_desc"], protocols=task["protocols"],
+                                         estimators=task["estimators"], settings=task["settings"],
+                                         seed=task["seed"], sift_map=smap, vote=task["vote"])
+        pnp_s += sum(r.time_s for r in frame_recs)
+        if plan is not None:
+            t0 = _time.perf_counter()
+            frame_recs = frame_recs + localize_cross_plan(plan, pd, estimators=task["estimators"],
+                                                          settings=task["settings"])
+            cross_s += _time.perf_counter() - t0
+        out.append(frame_recs)
+    return {"records": out, "sift_map_s": sift_s, "pnp_s": pnp_s, "cross_traversal_s": cross_s}
+
+
+def _verification(likelihood, sift_likelihood) -> str:
+    """How the vote estimator verifies each protocol's poses, in words (``info.vote.verification``)."""
+    by_rank = [p for p, lik in (("honest, random", likelihood), ("sift_map", sift_likelihood)) if lik is not None]
+    by_count = ["paper, oracle"] + (["honest, random"] if likelihood is None else []) + \
+        (["sift_map"] if sift_likelihood is None else [])
+    text = f"inlier count among the candidates ({', '.join(by_count)})"
+    if by_rank:
+        text = (f"match likelihood of every descriptor rank, each descriptor's own, fitted on the validation "
+                f"slice ({'; '.join(by_rank)}); " + text)
+    return text
 
 
 def add_cross_traversal_arguments(ap, default_on: bool) -> None:
@@ -320,6 +430,9 @@ def build_parser(prog: str | None = None):
                     help="comma-separated: magsac, epnp, vote (gravity-aware pose voting; default magsac)")
     ap.add_argument("--likelihood", default=None,
                     help="vote's match likelihood file (default: the one beside the checkpoint, if any)")
+    ap.add_argument("--sift-likelihood", default="auto",
+                    help="vote's SIFT map likelihood file (default: the dataset's, else the shipped one; "
+                         "'none': verify the SIFT map's poses by inlier count)")
     ap.add_argument("--imu-tilt-sigma-deg", type=float, default=DEFAULT_IMU_TILT_SIGMA_DEG,
                     help="vote: the simulated IMU's roll and pitch error, 1 sigma each (default "
                          f"{DEFAULT_IMU_TILT_SIGMA_DEG:g}, a consumer-grade IMU; 0: the INS attitude as it is)")
@@ -356,7 +469,8 @@ def main(argv=None, prog: str | None = None) -> int:
                   settings=args.settings, k=args.k, frame_stride=args.frame_stride,
                   cache_dir=out / "descriptors", show_progress=False if args.no_progress else None,
                   likelihood=likelihood, imu_tilt_sigma_deg=args.imu_tilt_sigma_deg,
-                  cross_traversal=cross_traversal_config(args))
+                  cross_traversal=cross_traversal_config(args),
+                  sift_likelihood=None if args.sift_likelihood == "none" else args.sift_likelihood)
     write_outputs(ev, out)
     for e in ev.estimators:
         print(f"\n{e}, top-{ev.info['settings']['k']}, {ev.info['frames_evaluated']} of "

@@ -369,3 +369,59 @@ def test_cross_traversal_localises_in_another_drives_map(info, checkpoint):
     with pytest.raises(ConfigError):
         E.evaluate(info.root, model, traversal="all", estimators=("vote",), frame_stride=64, show_progress=False,
                    cross_traversal=L.CrossTraversalConfig(map_run=map_run))
+
+
+def test_sift_map_likelihood_is_fitted_on_the_validation_slice_and_verifies_its_poses(info, checkpoint, tmp_path):
+    """python -m mmn calibrate --sift-map: the SIFT map baseline gets a likelihood of its own, fitted
+    like the learned descriptor's on the mapping traversals' test submaps with SIFT maps from the
+    other mapping traversals only; the vote estimator then verifies the SIFT map's poses with it."""
+    from mmn import pose_voting as V
+    from mmn.localize import sift_map as S
+
+    out = tmp_path / "sift.likelihood.json"
+    assert calibration.main(["--sift-map", "--dataset", str(info.root), "--frame-stride", "2", "--out", str(out),
+                             "--no-progress"]) == 0
+    lik = V.MatchLikelihood.load(out)
+    test_run = info.meta["world"]["test_run"]
+    src = lik.source
+    assert src["descriptor"] == "sift_map" and src["traversal"] == "mapping"
+    assert test_run not in src["mapping_runs"] and all(run != test_run for run, _ in src["submaps"])
+    assert src["sift_map"] == L.SiftMapConfig().to_dict() and src["command"].startswith("python -m mmn calibrate")
+    # real SIFT descriptors of true pairs rank near the top: a likelihood that tells matches apart
+    assert lik.pairs >= 50 and lik.log_lr[0] > 1.0 > 0.0 > lik.log_lr[-1]
+    # found in the dataset's folder before the shipped one; one fitted for other SIFT maps is skipped
+    shutil.copy(out, info.root / S.SIFT_LIKELIHOOD_NAME)
+    try:
+        assert S.find_sift_map_likelihood(info.root).log_lr == lik.log_lr
+        with pytest.warns(MMNWarning, match="fitted for SIFT maps"):
+            other = S.find_sift_map_likelihood(info.root, L.SiftMapConfig(max_views_per_run=3))
+        assert other is None
+        ev = E.evaluate(info.root, C.load_checkpoint(checkpoint)[0], protocols=("sift_map",),
+                        estimators=("vote",), settings=FAST, frame_stride=16, show_progress=False)
+    finally:
+        (info.root / S.SIFT_LIKELIHOOD_NAME).unlink()
+    assert ev.info["vote"]["sift_map_likelihood"]["descriptor"] == "sift_map"
+    assert "sift_map)" in ev.info["vote"]["verification"].split(";")[0]
+    # quantiles: pairs without a descriptor sit at the chance tail, described ones rank among themselves
+    d = np.array([[1.0, np.inf, 3.0, np.inf], [np.inf, np.inf, np.inf, np.inf]])
+    q = S.sift_map_quantiles(d)
+    assert q[0, 0] < q[0, 2] < 1.0 and (q[0, [1, 3]] == 1.0).all() and (q[1] == 1.0).all()
+    with pytest.raises(ConfigError):
+        calibration._validation_units(info.root, info, test_run)
+
+
+def test_worker_processes_give_the_same_records(info, checkpoint):
+    """The frames localised in two worker processes give the records of the inline loop."""
+    model, _ = C.load_checkpoint(checkpoint)
+
+    def run(workers):
+        ev = E.evaluate(info.root, model, protocols=("honest", "random", "prior", "sift_map"),
+                        estimators=("vote", "magsac"), settings=FAST, frame_stride=16, show_progress=False,
+                        cross_traversal=L.CrossTraversalConfig(), workers=workers)
+        assert ev.info["workers"] == min(workers, len(ev.info["submaps"]))
+        return [{k: v for k, v in r.to_dict().items() if k != "time_s"} for r in ev.records]
+
+    inline, pooled = run(1), run(2)
+    assert len(inline) == len(pooled) > 0 and inline == pooled
+    with pytest.raises(ConfigError):
+        E.resolve_workers(0, 3)

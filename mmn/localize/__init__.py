@@ -33,10 +33,11 @@ from .prior import prior_poses, prior_record, PRIOR_DRAWS
 from .summary import (format_table, group_records, plot_success_curves, success_curve, summarize,
                       TABLE_COLUMNS)
 from .settings import DEFAULT_SETTINGS, get_settings, LocalizationSettings
-from .sift_map import build_sift_map, query_sift_descriptors, sift_map_topk, SiftMap, SiftMapConfig
+from .sift_map import (build_sift_map, find_sift_map_likelihood, query_sift_descriptors, sift_map_distances,
+                       sift_map_quantiles, sift_map_topk, SiftMap, SiftMapConfig)
 from .queries import DEFAULT_IMU_TILT_SIGMA_DEG, localize_test_query, rig_camera_height, submap_ground, VoteContext
-from .cross import (choose_submap, CrossTraversal, CrossTraversalConfig, map_database, MapSubmap,
-                    MapTraversal, position_prior, retarget_query)
+from .cross import (choose_submap, CrossPlan, CrossTraversal, CrossTraversalConfig, localize_cross_plan,
+                    map_database, MapSubmap, MapTraversal, position_prior, retarget_query)
 from .synthetic import (synthetic_camera_pose, synthetic_correspondences, SYNTHETIC_IMAGE_SIZE,
                         SYNTHETIC_K, synthetic_query, synthetic_visible_points, SyntheticQuery)
 
@@ -45,7 +46,7 @@ __all__ = [
     "PAPER_GATE", "GATES", "AUTHORS_EULER_GATE_RAD", "translation_error", "rotation_error_deg",
     "euler_norm_error", "pose_errors", "within_gate",
     # cross-traversal
-    "CrossTraversal", "CrossTraversalConfig", "MapTraversal", "MapSubmap", "map_database",
+    "CrossTraversal", "CrossTraversalConfig", "CrossPlan", "localize_cross_plan", "MapTraversal", "MapSubmap", "map_database",
     "choose_submap", "position_prior", "retarget_query", "CROSS_PROTOCOLS",
     # prior
     "prior_poses", "prior_record", "PRIOR_DRAWS", "DEFAULT_IMU_TILT_SIGMA_DEG",
@@ -64,6 +65,7 @@ __all__ = [
     "LocalizationSettings", "DEFAULT_SETTINGS", "get_settings",
     # sift_map
     "SiftMap", "SiftMapConfig", "query_sift_descriptors", "build_sift_map", "sift_map_topk",
+    "sift_map_distances", "sift_map_quantiles", "find_sift_map_likelihood",
     # queries
     "localize_test_query", "VoteContext", "submap_ground", "rig_camera_height",
     # synthetic

@@ -226,8 +226,10 @@ class CrossTraversal:
             self._descriptors[submap] = np.asarray(self.embed_volumes(db.volumes), np.float32)
         return db, self._descriptors[submap]
 
-    def localize(self, query, patch_desc: np.ndarray, *, estimators: Sequence[str], settings) -> list:
-        """The ``cross_*`` records of one query (honest, random and prior in the map traversal)."""
+    def plan(self, query) -> CrossPlan:
+        """Everything but the localisation itself for one query: the position prior, the chosen map
+        submap (its database embedded on first use), the retargeted query, its up direction.
+        Runs where the model is; :func:`localize_cross_plan` can then run anywhere."""
         if query.run not in self._query_maps:
             self._query_maps[query.run] = load_map(self.world_path / "maps" / query.run)
         entry = self._query_maps[query.run].submaps[int(query.submap)]
@@ -240,18 +242,42 @@ class CrossTraversal:
         submap, track_m = choose_submap(prior_ned, self.map.tracks)
         db, volume_desc = self._descriptors_of(submap)
         rt, reference = retarget_query(query, db, T_ned_ins, T_ned_true)
+        rt = dataclasses.replace(rt, volumes=None)      # the descriptors are all localisation needs
         up_query = -origin[:3, :3].T @ np.array([0.0, 0.0, 1.0])
         R_submap_image = np.asarray(query.T_submap_camera)[:3, :3] @ G_CAMERA_IMAGE[:3, :3]
         vote = None
         if self.camera_height_m is not None:
             vote = VoteContext(db.ground, self.camera_height_m, self.likelihood, self.imu_tilt_sigma_deg,
                                gravity_source=(R_submap_image, up_query))
-        records = localize_test_query(rt, patch_desc, volume_desc, protocols=("honest", "random", "prior"),
-                                      estimators=estimators, settings=settings, seed=self.seed, vote=vote)
         true_xy = (T_ned_true if T_ned_true is not None else T_ned_ins)[:2, 3]
-        for r in records:
-            r.protocol = "cross_" + r.protocol
-            r.frame.update(submap=int(query.submap), map_run=self.map.run, map_submap=int(submap),
-                           position_prior_error_m=float(np.linalg.norm(prior_ned[:2] - true_xy)),
-                           track_distance_m=track_m, reference=reference)
-        return records
+        frame = dict(submap=int(query.submap), map_run=self.map.run, map_submap=int(submap),
+                     position_prior_error_m=float(np.linalg.norm(prior_ned[:2] - true_xy)),
+                     track_distance_m=track_m, reference=reference)
+        return CrossPlan(rt, volume_desc, vote, frame, self.seed)
+
+    def localize(self, query, patch_desc: np.ndarray, *, estimators: Sequence[str], settings) -> list:
+        """The ``cross_*`` records of one query (honest, random and prior in the map traversal)."""
+        return localize_cross_plan(self.plan(query), patch_desc, estimators=estimators, settings=settings)
+
+
+@dataclass
+class CrossPlan:
+    """One query made ready for the map traversal (:meth:`CrossTraversal.plan`): the retargeted
+    query (no volumes), the map submap's volume descriptors, the vote context, the record fields."""
+
+    query: Any
+    volume_desc: np.ndarray
+    vote: Any
+    frame: dict
+    seed: int
+
+
+def localize_cross_plan(plan: CrossPlan, patch_desc: np.ndarray, *, estimators: Sequence[str],
+                        settings) -> list:
+    """The ``cross_*`` records of one planned query (honest, random and prior in the map traversal)."""
+    records = localize_test_query(plan.query, patch_desc, plan.volume_desc, protocols=("honest", "random", "prior"),
+                                  estimators=estimators, settings=settings, seed=plan.seed, vote=plan.vote)
+    for r in records:
+        r.protocol = "cross_" + r.protocol
+        r.frame.update(plan.frame)
+    return records

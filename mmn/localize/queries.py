@@ -25,7 +25,8 @@ from .prior import prior_record
 from .protocols import (ALL_PROTOCOLS, build_correspondences, FrameRecord, HONEST_PROTOCOLS,
                         localize_frame, mutual_mask, random_descriptors)
 from .settings import get_settings, LocalizationSettings
-from .sift_map import query_sift_descriptors, sift_map_topk, SiftMap
+from .sift_map import (query_sift_descriptors, sift_map_distances, sift_map_quantiles, sift_map_topk,
+                       SiftMap)
 
 
 #: Roll and pitch error (1 sigma, degrees) of the simulated IMU that gives the vote estimator its up
@@ -45,7 +46,9 @@ def localize_test_query(query, patch_desc: np.ndarray, volume_desc: np.ndarray, 
     floor, :mod:`mmn.localize.prior`): the query's up
     direction comes from its INS attitude (roll and pitch only, what an IMU measures); with a match
     likelihood, ``honest`` and ``random`` poses are verified with every descriptor rank of their
-    own descriptors, the other protocols by their inlier count.
+    own descriptors, ``sift_map`` poses likewise with the SIFT map's own likelihood
+    (``vote.sift_likelihood``), the other protocols (and any without a likelihood) by their inlier
+    count.
     """
     cfg = get_settings(settings)
     kp2d = query.keypoints[:, :2] if len(query.keypoints) else np.zeros((0, 2))
@@ -63,6 +66,7 @@ def localize_test_query(query, patch_desc: np.ndarray, volume_desc: np.ndarray, 
     if cfg.mutual_k and idx.shape[1]:
         mask = mutual_mask(patch_desc, volume_desc, idx, cfg.mutual_k)
     out = []
+    sift_dist = None
     for protocol in protocols:
         if protocol == "prior":          # no correspondences: a pose drawn from the priors
             for est in estimators:
@@ -73,7 +77,8 @@ def localize_test_query(query, patch_desc: np.ndarray, volume_desc: np.ndarray, 
             if sift_map is None:
                 raise ConfigError("the sift_map protocol needs a SiftMap (build_sift_map)")
             qd = query_sift_descriptors(query)
-            sidx, sdist = sift_map_topk(qd, sift_map, M, cfg.k)
+            sift_dist = sift_map_distances(qd, sift_map, M)
+            sidx, sdist = sift_map_topk(qd, sift_map, M, cfg.k, distances=sift_dist)
             corr = build_correspondences("sift_map", sidx, sdist, kp2d, kp3d, gt,
                                          ratio=cfg.ratio if sidx.shape[1] >= 2 else None,
                                          mask=np.isfinite(sdist))
@@ -91,7 +96,8 @@ def localize_test_query(query, patch_desc: np.ndarray, volume_desc: np.ndarray, 
             prior = None
             if est in PRIOR_ESTIMATORS and vote is not None:
                 prior = vote.prior(query, patch_desc if protocol == "honest" else None, volume_desc,
-                                   random_key=query.image_id if protocol == "random" else None, seed=seed)
+                                   random_key=query.image_id if protocol == "random" else None, seed=seed,
+                                   sift_distances=sift_dist if protocol == "sift_map" else None)
             out.append(localize_frame(corr, query.K, est, T_world_camera_true=query.T_submap_camera,
                                       seed=derive_seed(seed, "pnp", protocol, query.image_id) % (2**31),
                                       frame=meta, prior=prior, **opts))
@@ -105,7 +111,9 @@ class VoteContext:
     ``ground`` the submap's :class:`mmn.pose_voting.GroundModel` (from the ground points the map
     builder removed), ``camera_height_m`` the camera's height above the ground (measured on the
     mapping traversals, :func:`rig_camera_height`), ``likelihood`` the checkpoint's
-    :class:`mmn.pose_voting.MatchLikelihood` (None: verify by inlier count).
+    :class:`mmn.pose_voting.MatchLikelihood` (None: verify by inlier count), ``sift_likelihood``
+    the SIFT map's own (:func:`mmn.calibration.fit_sift_map_likelihood`; None: the SIFT map's poses
+    are verified by inlier count).
     ``imu_tilt_sigma_deg``: the simulated IMU's error, the 1-sigma error of its roll and of its
     pitch: each query's up direction is tilted about a random horizontal axis by a Rayleigh-distributed
     angle of that scale (seeded per image). The default, :data:`DEFAULT_IMU_TILT_SIGMA_DEG`, is a
@@ -120,10 +128,14 @@ class VoteContext:
     likelihood: Any = None
     imu_tilt_sigma_deg: float = 0.0     # roll and pitch error (1 sigma each) of the simulated IMU
     gravity_source: tuple | None = None
+    sift_likelihood: Any = None
 
-    def prior(self, query, patch_desc=None, volume_desc=None, random_key=None, seed: int = 0):
+    def prior(self, query, patch_desc=None, volume_desc=None, random_key=None, seed: int = 0,
+              sift_distances=None):
         """The :class:`mmn.pose_voting.VotePrior` of ``query``; a verifier from ``patch_desc`` (the
-        query's descriptors) or from the random baseline's descriptors drawn with ``random_key``."""
+        query's descriptors), from the random baseline's descriptors drawn with ``random_key``, or
+        from ``sift_distances`` ((P, M), :func:`mmn.localize.sift_map.sift_map_distances`) with
+        ``sift_likelihood``."""
         if self.gravity_source is None:
             R_submap_image = np.asarray(query.T_submap_camera)[:3, :3] @ G_CAMERA_IMAGE[:3, :3]
             gravity = gravity_in_image(R_submap_image, self.ground.E[2])
@@ -138,7 +150,11 @@ class VoteContext:
         verifier = None
         kp = query.keypoints[:, :2] if len(query.keypoints) else np.zeros((0, 2))
         M = len(query.points3d)
-        if self.likelihood is not None and len(kp) and M:
+        if sift_distances is not None:
+            if self.sift_likelihood is not None and len(kp) and M:
+                verifier = RankVerifier.from_quantiles(kp, query.points3d, sift_map_quantiles(sift_distances),
+                                                       self.sift_likelihood, query.image_size)
+        elif self.likelihood is not None and len(kp) and M:
             if random_key is not None:
                 q, d = random_descriptors(len(kp), M, seed=seed, key=random_key)
                 dist = pairwise_sq_distances(q, d)

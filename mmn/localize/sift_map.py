@@ -1,22 +1,28 @@
 """``sift_map``, the traditional baseline: :func:`build_sift_map` attaches SIFT descriptors from the
 *mapping* traversals' images to the submap's 3D keypoints; the query's SIFT descriptors
 (:func:`query_sift_descriptors`) are matched to them with top-K (:func:`sift_map_topk`) and
-localised like ``honest``.
+localised like ``honest``. The vote estimator verifies its poses with the SIFT map's own match
+likelihood (:func:`find_sift_map_likelihood`), fitted on the validation slice like the learned
+descriptor's (:func:`mmn.calibration.fit_sift_map_likelihood`, ``python -m mmn calibrate --sift-map``).
 """
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
 from ..configs import Config
+from ..errors import MMNWarning
 from ..geometry import invert_se3
 from ..keypoints import SIFT_BASE_SIGMA, SiftConfig, to_grey, valid_pixel_mask
 from ..lidar_map import load_map
 from ..mining import (depth_buffer, is_occluded, nearest_within, visible_in_depth_map,
                       zbuffer_depth_at)
+from ..pose_voting import MatchLikelihood, rank_quantiles
 from ..retrieval import pairwise_sq_distances
 
 
@@ -54,6 +60,32 @@ class SiftMapConfig(Config):
     max_depth_m: float = 40.0
     match_radius_px: float = 3.0        # nearest detected SIFT keypoint to the projection (paper's rule)
     use_truth: bool = False             # True: an idealised map, mapping images at their true poses
+
+
+#: The SIFT map's likelihood file name: in a dataset's folder (fitted on its validation slice by
+#: ``python -m mmn calibrate --sift-map``), and shipped beside the checkpoint (fitted on ``small``'s).
+SIFT_LIKELIHOOD_NAME = "sift_map.likelihood.json"
+SHIPPED_SIFT_LIKELIHOOD = Path(__file__).resolve().parents[2] / "data" / "checkpoints" / SIFT_LIKELIHOOD_NAME
+
+
+def find_sift_map_likelihood(dataset_root=None, config: SiftMapConfig | None = None) -> MatchLikelihood | None:
+    """The SIFT map's match likelihood: the dataset's own (``<dataset>/sift_map.likelihood.json``),
+    else the shipped one; None when neither exists. A file fitted with another
+    :class:`SiftMapConfig` than ``config`` is skipped with a warning (its map was built otherwise).
+    """
+    want = (config or SiftMapConfig()).to_dict()
+    for path in ([Path(dataset_root) / SIFT_LIKELIHOOD_NAME] if dataset_root is not None else []) + \
+            [SHIPPED_SIFT_LIKELIHOOD]:
+        if not path.exists():
+            continue
+        lik = MatchLikelihood.load(path)
+        if lik.source.get("sift_map") != want:
+            warnings.warn(f"{path}: fitted for SIFT maps built with {lik.source.get('sift_map')}, not "
+                          f"{want}; skipped (refit: python -m mmn calibrate --sift-map)", MMNWarning,
+                          stacklevel=2)
+            continue
+        return lik
+    return None
 
 
 def _sift_descriptors(grey: np.ndarray, kp: np.ndarray | None = None, mask=None, detector=None):
@@ -188,29 +220,49 @@ def build_sift_map(world, run: str, submap: int, points3d: np.ndarray, image_siz
     return SiftMap(D, kidx, views, runs, "truth" if truth_ok else "ins")
 
 
-def sift_map_topk(query_desc: np.ndarray, sift_map: SiftMap, num_keypoints: int, k: int):
-    """Top-``k`` distinct 3D keypoints per query descriptor: (idx (P, k), squared dist (P, k)).
-
-    A keypoint's distance is its nearest map descriptor's. Keypoints without any descriptor can
-    never be candidates; a patch with fewer than ``k`` described keypoints gets fewer (the rest
-    padded with its last candidate repeated at infinite distance is avoided: the columns are cut
-    to the smallest count). Query rows OpenCV could not describe (NaN) get no candidates.
-    """
+def sift_map_distances(query_desc: np.ndarray, sift_map: SiftMap, num_keypoints: int) -> np.ndarray:
+    """(P, M) squared distance of every query descriptor to every 3D keypoint of the submap: the
+    keypoint's nearest map descriptor's; infinite for keypoints without a descriptor and for query
+    rows OpenCV could not describe (NaN)."""
     P = len(query_desc)
+    per_kp = np.full((P, int(num_keypoints)), np.inf)
     if P == 0 or len(sift_map) == 0:
-        return np.zeros((P, 0), np.int64), np.zeros((P, 0))
+        return per_kp
     qd = np.nan_to_num(np.asarray(query_desc, np.float64), nan=0.0)
     d = pairwise_sq_distances(qd, sift_map.descriptors)                    # (P, R)
-    per_kp = np.full((P, int(num_keypoints)), np.inf)
     # the nearest descriptor of each keypoint: min over its rows
     order = np.argsort(sift_map.keypoint, kind="stable")
     kp_sorted = sift_map.keypoint[order]
     starts = np.r_[0, np.flatnonzero(np.diff(kp_sorted)) + 1]
-    mins = np.minimum.reduceat(d[:, order], starts, axis=1)
-    per_kp[:, kp_sorted[starts]] = mins
-    kk = min(int(k), len(starts))
+    per_kp[:, kp_sorted[starts]] = np.minimum.reduceat(d[:, order], starts, axis=1)
+    per_kp[~np.isfinite(np.asarray(query_desc, np.float64)).all(1)] = np.inf
+    return per_kp
+
+
+def sift_map_quantiles(distances: np.ndarray) -> np.ndarray:
+    """(P, M) rank quantiles (:func:`mmn.pose_voting.rank_quantiles`) of SIFT-map distances, with
+    every pair without a descriptor (infinite distance) at quantile 1: the SIFT map's input to a
+    :class:`mmn.pose_voting.MatchLikelihood`, at fitting and at verification alike."""
+    d = np.asarray(distances)
+    q = rank_quantiles(d)
+    q[~np.isfinite(d)] = 1.0
+    return q
+
+
+def sift_map_topk(query_desc: np.ndarray, sift_map: SiftMap, num_keypoints: int, k: int,
+                  distances: np.ndarray | None = None):
+    """Top-``k`` distinct 3D keypoints per query descriptor: (idx (P, k), squared dist (P, k)).
+
+    A keypoint's distance is its nearest map descriptor's (:func:`sift_map_distances`, or
+    ``distances`` when already computed). Keypoints without any descriptor can never be candidates:
+    the columns are cut to the number of described keypoints when it is below ``k``. Query rows
+    OpenCV could not describe (NaN) get no candidates (infinite distances).
+    """
+    P = len(query_desc)
+    if P == 0 or len(sift_map) == 0:
+        return np.zeros((P, 0), np.int64), np.zeros((P, 0))
+    per_kp = sift_map_distances(query_desc, sift_map, num_keypoints) if distances is None else distances
+    kk = min(int(k), sift_map.keypoints_described)
     idx = np.argsort(per_kp, axis=1, kind="stable")[:, :kk]
     dist = np.take_along_axis(per_kp, idx, 1)
-    bad = ~np.isfinite(np.asarray(query_desc, np.float64)).all(1)
-    dist[bad] = np.inf
     return idx.astype(np.int64), dist
