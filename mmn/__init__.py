@@ -10,7 +10,7 @@ layer         modules
 foundations   errors, utils, configs, geometry, classes, pointcloud
 data          robotcar, scene, world, world_comparison, inputs, lidar_map
 mining        keypoints, mining, dataset
-model         network, checkpoint, synthetic_triplets
+model         precision, network, checkpoint, synthetic_triplets
 cores         retrieval, pose_voting, localize
 drivers       train, evaluation, calibration, failures, exercises
 top           demo, cli
@@ -28,14 +28,14 @@ What each holds, and its notebook:
   removed (01).
 * ``keypoints`` ISS and SIFT (02); ``mining`` 2D-3D correspondence mining (03); ``dataset`` the
   patch dataset (03).
-* ``network`` the VGG + PointNet triplet network and its loss (04); ``checkpoint`` the checkpoint
-  format, the shipped default; ``synthetic_triplets`` learnable triplet data with a known answer
-  (tests, benchmarks).
+* ``precision`` fp32 or bf16 autocast, chosen by the hardware; ``network`` the VGG + PointNet
+  triplet network and its loss (04); ``checkpoint`` the checkpoint format, the shipped default;
+  ``synthetic_triplets`` learnable triplet data with a known answer (tests, benchmarks).
 * ``retrieval`` descriptors and top-K recall (05); ``pose_voting`` gravity-aware pose voting (06);
   ``localize`` PnP + RANSAC, the protocols, pose errors, the SIFT-map baseline (06).
 * ``train`` training (04); ``evaluation`` the evaluation loop, results and the D study (05, 06);
-  ``calibration`` the vote estimator's match likelihood (06); ``failures`` failure analysis (07);
-  ``exercises`` the notebooks' exercises.
+  ``calibration`` the vote estimator's match likelihoods, the checkpoint's and the SIFT map's
+  (06); ``failures`` failure analysis (07); ``exercises`` the notebooks' exercises.
 * ``demo`` the whole pipeline on one world; ``cli`` ``python -m mmn <stage>``.
 
 Subpackages (``scene``, ``world``, ``dataset``, ``localize``, ``failures``) are one entry of the

@@ -55,6 +55,7 @@ from .evaluation import (add_cross_traversal_arguments, choose_stride, count_tes
 from .dataset import resolve_dataset
 from .inputs import add_input_arguments, limit_threads, resolve_world
 from .pose_voting import checkpoint_likelihood, likelihood_path
+from .precision import PRECISIONS
 from .utils import run_stage
 
 
@@ -73,11 +74,13 @@ def run_demo(preset: str = DEFAULT_PRESET, seed: int = 0, out=None, checkpoint=N
              dataset_dir=None, max_frames: int | None = DEFAULT_MAX_FRAMES, frame_stride: int | None = None,
              estimators=DEFAULT_ESTIMATORS, protocols=None, k: int | None = None, settings: str | None = None,
              show_progress: bool | None = None, log=print,
-             cross_traversal: L.CrossTraversalConfig | None = L.CrossTraversalConfig()) -> dict:
+             cross_traversal: L.CrossTraversalConfig | None = L.CrossTraversalConfig(),
+             precision: str = "fp32") -> dict:
     """Everything :mod:`mmn.demo` describes; returns the ``results.json`` content.
 
     ``cross_traversal`` (default: the first mapping traversal's map, a 5 m position prior) also
     localises the same query images in another drive's map; None: the paper's same-drive protocol only.
+    ``precision`` of the embedding (:mod:`mmn.precision`; fp32: the same numbers on every machine).
 
     The world is ``dataset_dir``'s, else ``world_dir``, else the ``preset`` world of ``seed``
     (generated if missing); ``out`` defaults to :func:`default_out` of that world's folder name.
@@ -117,7 +120,7 @@ def run_demo(preset: str = DEFAULT_PRESET, seed: int = 0, out=None, checkpoint=N
     ev = evaluate(info.root, model, protocols=tuple(protocols or L.ALL_PROTOCOLS),
                   estimators=tuple(estimators), settings=settings, k=k, frame_stride=stride,
                   cache_dir=out / "descriptors", show_progress=show_progress, likelihood=likelihood,
-                  cross_traversal=cross_traversal)
+                  cross_traversal=cross_traversal, precision=precision)
     ev.info["checkpoint"] = str(ckpt)
     ev.info["data_time_s"] = t_data
     ev.info["total_time_s"] = time.perf_counter() - t0
@@ -183,6 +186,9 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
                     choices=configs.names("localization"), help="named localisation settings (default kit)")
     ap.add_argument("--settings", dest="settings", help=argparse.SUPPRESS)   # the name before
     add_cross_traversal_arguments(ap, default_on=True)
+    ap.add_argument("--precision", default="fp32", choices=PRECISIONS,
+                    help="embedding precision: fp32 (default: the same numbers on every machine), bf16, or "
+                         "auto (bf16 where the CPU has bf16 units: faster there)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bars")
     return ap
 
@@ -197,7 +203,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
              frame_stride=1 if args.all_frames else args.frame_stride,
              estimators=tuple(e.strip() for e in args.estimator.split(",") if e.strip()),
              k=args.k, settings=args.settings, show_progress=False if args.no_progress else None,
-             cross_traversal=cross_traversal_config(args))
+             cross_traversal=cross_traversal_config(args), precision=args.precision)
     return 0
 
 

@@ -44,6 +44,7 @@ from .localize import (ALL_PROTOCOLS, build_sift_map, CROSS_PROTOCOLS, CrossTrav
                        SiftMapConfig, submap_ground, summarize, VoteContext)
 from .localize.sift_map import find_sift_map_likelihood
 from .pose_voting import checkpoint_likelihood, MatchLikelihood
+from .precision import PRECISIONS, resolve_precision
 from .retrieval import (embed_test_data, embed_volumes, evaluation_submaps, frames_per_submap, plot_recall_curves,
                         recall_curve)
 from .utils import (atomic_path, json_default, progress, run_stage, temporary_environ, write_json_atomic,
@@ -105,6 +106,8 @@ class Evaluation:
                "by_estimator": {e: self.summaries(e) for e in self.estimators},
                "assumptions": {e: self.assumptions(e) for e in self.estimators},
                "recall": self.recall, "info": self.info}
+        if self.info.get("paper_exact"):
+            out["paper_exact"] = paper_exact_summary(self)
         return _finite(json.loads(json.dumps(out, default=lambda o: json_default(o, strict=False))))
 
     def assumptions(self, estimator: str | None = None) -> dict[str, str]:
@@ -169,7 +172,7 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
              show_progress: bool | None = None, on_frame=None, likelihood=None,
              imu_tilt_sigma_deg: float = DEFAULT_IMU_TILT_SIGMA_DEG,
              cross_traversal: CrossTraversalConfig | None = None, sift_likelihood: Any = "auto",
-             workers: int | None = None) -> Evaluation:
+             workers: int | None = None, precision: str = "fp32") -> Evaluation:
     """Localise every evaluated query image of the test data under every protocol and estimator.
 
     ``dataset_root``: a built dataset (:func:`mmn.dataset.ensure_dataset`); ``model``: a loaded
@@ -198,7 +201,9 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
 
     ``workers`` processes localise the frames (:func:`resolve_workers`; None: one per core, at most
     2), a submap at a time, while this process embeds the next submap; the records are the same
-    for any number of workers (every random draw is seeded per image).
+    for any number of workers (every random draw is seeded per image). ``precision`` of the
+    embedding (:mod:`mmn.precision`): "fp32" (default, the same descriptors on every machine),
+    "bf16" or "auto".
 
     ``cross_traversal`` (a :class:`mmn.localize.CrossTraversalConfig`) also localises every evaluated
     query in another drive's Lidar map, its submap chosen by a coarse position prior
@@ -247,8 +252,14 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
                               "localise in another drive's map")
         cross = CrossTraversal(info_ds.world_path, cross_traversal, map_run, info_ds.config,
                                model.config.num_points,
-                               lambda vols: embed_volumes(model, vols), camera_height_m=camera_height,
+                               lambda vols: embed_volumes(model, vols, precision=precision),
+                               camera_height_m=camera_height,
                                likelihood=likelihood, imu_tilt_sigma_deg=imu_tilt_sigma_deg, seed=seed)
+    wanted = None if cross_traversal is None else cross_traversal.estimators
+    cross_estimators = tuple(e for e in estimators if wanted is None or e in wanted)
+    if cross is not None and not cross_estimators:
+        raise ConfigError(f"none of the cross rows' estimators {cross_traversal.estimators} is evaluated "
+                          f"({estimators})")
     t_start = _time.perf_counter()
     records: list[FrameRecord] = []
     done_submaps = []
@@ -274,7 +285,7 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
         pending: list = []                      # in submission order, so records keep the serial order
         t_embed = _time.perf_counter()
         for sd in embed_test_data(model, dataset_root, submaps=units, frame_stride=frame_stride,
-                                  cache_dir=cache_dir, seed=seed, show_progress=False):
+                                  cache_dir=cache_dir, seed=seed, show_progress=False, precision=precision):
             timing["embed_s"] += _time.perf_counter() - t_embed
             done_submaps.append(sd)
             frames_total += sd.frames_total
@@ -285,6 +296,7 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
             task = {"queries": [dataclasses.replace(q, volumes=None) for q in sd.queries],
                     "patch_desc": sd.patch_desc, "volume_desc": sd.volume_desc, "protocols": protocols,
                     "estimators": estimators, "settings": cfg, "seed": seed, "cross_plans": plans,
+                    "cross_estimators": cross_estimators,
                     "vote": (VoteContext(submap_ground(info_ds.world_path, sd.run, sd.submap), camera_height,
                                          likelihood, imu_tilt_sigma_deg, sift_likelihood=sift_likelihood)
                              if use_vote else None),
@@ -315,7 +327,8 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
             "sift_map": asdict(sift_map or SiftMapConfig()) if "sift_map" in protocols else None,
             "vote": vote_info,
             "model": {"descriptor_dim": int(model.config.descriptor_dim), "preset": model.config.preset},
-            "seed": int(seed), "workers": n_workers, "time_s": _time.perf_counter() - t_start,
+            "seed": int(seed), "workers": n_workers, "precision": resolve_precision(precision, model.device),
+            "time_s": _time.perf_counter() - t_start,
             "timing_s": timing}
     return Evaluation(records=records, recall=recall, info=info)
 
@@ -378,7 +391,7 @@ def localize_submap_frames(task: dict) -> dict:
         pnp_s += sum(r.time_s for r in frame_recs)
         if plan is not None:
             t0 = _time.perf_counter()
-            frame_recs = frame_recs + localize_cross_plan(plan, pd, estimators=task["estimators"],
+            frame_recs = frame_recs + localize_cross_plan(plan, pd, estimators=task["cross_estimators"],
                                                           settings=task["settings"])
             cross_s += _time.perf_counter() - t0
         out.append(frame_recs)
@@ -397,6 +410,42 @@ def _verification(likelihood, sift_likelihood) -> str:
     return text
 
 
+#: The authors' evaluation, as their released code ran it (``--paper-exact``), in words.
+PAPER_EXACT = ("paper-exact: the authors' evaluation -- top-5 by squared L2; only the ground-truth pairs "
+               "found in the top-5 go to PnP (the oracle filter), images with fewer than 4 skipped; "
+               "cv2.solvePnPRansac EPnP, 5,000 iterations, 8 px, confidence 0.99; ground truth by the "
+               "authors' code's 10 px / 4-view rule (a dataset mined with --mining-preset authors-code); "
+               "success at 10 m and 0.8 rad on the norm of the Euler angles; averages over the successes")
+PAPER_EXACT_PROTOCOLS = ("paper", "honest", "oracle", "random", "prior")
+
+
+def check_paper_exact_dataset(info: DatasetInfo) -> None:
+    """Refuse a dataset whose test ground truth is not the authors' (10 px radius, >= 4 views)."""
+    cfg = info.config
+    if float(cfg.test_match_radius_px) != 10.0 or int(cfg.min_views) != 4:
+        raise ConfigError(f"{info.root}: --paper-exact needs the authors' ground truth (10 px, 4 views); this "
+                          f"dataset was mined with {cfg.name!r} ({cfg.test_match_radius_px:g} px, "
+                          f"{cfg.min_views} views). Build one: python -m mmn dataset --world "
+                          f"{info.world_path} --mining-preset authors-code")
+
+
+def paper_exact_summary(ev: Evaluation) -> dict:
+    """The ``paper_exact`` block of results.json: the ``paper`` protocol of ``epnp`` under the
+    authors' gate, over the frames it evaluated (their denominator) and over all frames, with
+    the honest, oracle and floor rows' rates under the same gate beside it."""
+    s = ev.summaries("epnp")
+    main = s["paper"]
+    return {"description": PAPER_EXACT, "frames": main["frames"], "evaluated": main["evaluated"],
+            "successes": main["successes_authors"],
+            "success_rate_evaluated": main["success_rate_authors_evaluated"],
+            "success_rate": main["success_rate_authors"],
+            "mean_t_m_success": main["mean_t_m_success_authors"],
+            "mean_r_euler_deg_success": main["mean_r_euler_deg_success_authors"],
+            # the same gate for every row; the priors' floor has its expected rate at (10 m, 45 deg)
+            "beside": {**{p: s[p]["success_rate_authors"] for p in ("honest", "oracle", "random") if p in s},
+                       **({"prior at (10 m, 45 deg)": s["prior"]["success_rate"]} if "prior" in s else {})}}
+
+
 def add_cross_traversal_arguments(ap, default_on: bool) -> None:
     """``--cross-traversal`` (or ``--no-cross-traversal``), ``--map-run``, ``--position-sigma-m``."""
     g = ap.add_argument_group("cross-traversal localisation (the same queries in another drive's map)")
@@ -412,12 +461,17 @@ def add_cross_traversal_arguments(ap, default_on: bool) -> None:
     g.add_argument("--position-sigma-m", type=float, default=defaults.position_sigma_m,
                    help="the coarse position prior's horizontal error, 1 sigma per axis "
                         f"(default {defaults.position_sigma_m:g} m)")
+    g.add_argument("--cross-estimators", default=None,
+                   help="comma-separated estimators of the cross rows (default: every one evaluated)")
 
 
 def cross_traversal_config(args) -> CrossTraversalConfig | None:
     """The :class:`CrossTraversalConfig` of parsed arguments, or None when it is off."""
     on = getattr(args, "cross_traversal", False) or not getattr(args, "no_cross_traversal", True)
-    return CrossTraversalConfig(map_run=args.map_run, position_sigma_m=args.position_sigma_m) if on else None
+    chosen = getattr(args, "cross_estimators", None)
+    estimators = tuple(e.strip() for e in chosen.split(",") if e.strip()) if chosen else None
+    return CrossTraversalConfig(map_run=args.map_run, position_sigma_m=args.position_sigma_m,
+                                estimators=estimators) if on else None
 
 
 def build_parser(prog: str | None = None):
@@ -430,6 +484,15 @@ def build_parser(prog: str | None = None):
                     help="comma-separated: magsac, epnp, vote (gravity-aware pose voting; default magsac)")
     ap.add_argument("--likelihood", default=None,
                     help="vote's match likelihood file (default: the one beside the checkpoint, if any)")
+    ap.add_argument("--paper-exact", action="store_true",
+                    help="the authors' evaluation: EPnP-RANSAC (5,000 iterations, 8 px), the oracle-filtered "
+                         "paper protocol beside honest, oracle, random and prior, the Euler-norm 0.8 rad gate; "
+                         "needs a dataset mined with --mining-preset authors-code (10 px / 4-view ground truth)")
+    ap.add_argument("--precision", default="fp32", choices=PRECISIONS,
+                    help="embedding precision: fp32 (default: the same descriptors on every machine), bf16 "
+                         "autocast, or auto (bf16 where the CPU has bf16 units)")
+    ap.add_argument("--workers", type=int, default=None,
+                    help="processes that localise the frames (default: one per core, at most 2)")
     ap.add_argument("--sift-likelihood", default="auto",
                     help="vote's SIFT map likelihood file (default: the dataset's, else the shipped one; "
                          "'none': verify the SIFT map's poses by inlier count)")
@@ -458,6 +521,9 @@ def main(argv=None, prog: str | None = None) -> int:
     protocols = tuple(p.strip() for p in args.protocols.split(",") if p.strip())
     estimators = tuple(e.strip() for e in args.estimator.split(",") if e.strip())
     info = dataset_from_args(args)
+    if args.paper_exact:
+        check_paper_exact_dataset(info)
+        protocols, estimators, args.settings, args.k = PAPER_EXACT_PROTOCOLS, ("epnp",), "paper", 5
     ckpt = resolve_checkpoint(args.checkpoint)
     model, _ = load_checkpoint(ckpt)
     limit_threads()
@@ -470,14 +536,32 @@ def main(argv=None, prog: str | None = None) -> int:
                   cache_dir=out / "descriptors", show_progress=False if args.no_progress else None,
                   likelihood=likelihood, imu_tilt_sigma_deg=args.imu_tilt_sigma_deg,
                   cross_traversal=cross_traversal_config(args),
-                  sift_likelihood=None if args.sift_likelihood == "none" else args.sift_likelihood)
-    write_outputs(ev, out)
+                  sift_likelihood=None if args.sift_likelihood == "none" else args.sift_likelihood,
+                  workers=args.workers, precision=args.precision)
+    if args.paper_exact:
+        ev.info["paper_exact"] = True
+    results = write_outputs(ev, out)
     for e in ev.estimators:
         print(f"\n{e}, top-{ev.info['settings']['k']}, {ev.info['frames_evaluated']} of "
               f"{ev.info['frames_total']} frames:\n")
         print(ev.table(e, markdown=False))
+    if args.paper_exact:
+        pe = results["paper_exact"]
+        print(f"\n{PAPER_EXACT}\n  {pe['successes']} of {pe['evaluated']} evaluated images "
+              f"({_pct(pe['success_rate_evaluated'])}; {_pct(pe['success_rate'])} of all {pe['frames']}), mean "
+              f"error over the successes {_num(pe['mean_t_m_success'], ' m')} / "
+              f"{_num(pe['mean_r_euler_deg_success'], ' deg')}; under the same gate: "
+              + ", ".join(f"{p} {_pct(v)}" for p, v in pe["beside"].items()))
     print(f"\nwrote {out / 'results.json'}")
     return 0
+
+
+def _pct(x) -> str:
+    return "n/a" if x is None else f"{100 * x:.1f} %"
+
+
+def _num(x, unit: str) -> str:
+    return "n/a" if x is None else f"{x:.2f}{unit}"
 
 
 def count_test_frames(dataset_root, traversal: str | None = None) -> int:

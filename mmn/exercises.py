@@ -273,7 +273,7 @@ def check_project_points(fn: Callable) -> None:
                  "uv", atol=1e-6, hint=hint_for(pts[front]))
         _compare(name, case, inputs, np.asarray(visible, bool).astype(float) if np.shape(visible) == e_vis.shape
                  else visible, e_vis.astype(float), ref, "visible", exact=True,
-                 hint="visible = depth > 0 and 0.5 <= u <= W - 0.5 and 0.5 <= v <= H - 0.5 (the SDK's rule)")
+                 hint="visible = depth > 0 and 0.5 <= u <= W - 0.5 and 0.5 <= v <= H - 0.5 (the kit's rule; the SDK's differs at the right and bottom edges)")
     _passed(name, len(cases), ref)
 
 

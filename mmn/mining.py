@@ -500,7 +500,8 @@ class _Frames:
 
 
 def _project(model, T_submap_camera: np.ndarray, points: np.ndarray, image_size):
-    """Submap points -> (uv, depth, visible) with the camera model (float64, the SDK's rule)."""
+    """Submap points -> (uv, depth, visible) with the camera model (float64, the kit's in-image rule:
+    :meth:`mmn.robotcar.CameraModel.project`)."""
     pc = (np.asarray(points, np.float64) - T_submap_camera[:3, 3]) @ T_submap_camera[:3, :3]
     return model.project(pc, image_size)
 

@@ -53,6 +53,7 @@ import torch.nn.functional as F
 from . import configs
 from .configs import Config
 from .errors import CheckpointError, ConfigError, DataFormatError, MissingFileError
+from .precision import autocast, resolve_precision
 from .utils import progress as progress_bar
 
 
@@ -404,29 +405,34 @@ class MatchNet(nn.Module):
         return next(self.parameters()).device
 
     @torch.no_grad()
-    def embed_patches(self, patches, batch_size: int = 256, progress: bool = False) -> np.ndarray:
+    def embed_patches(self, patches, batch_size: int = 256, progress: bool = False,
+                      precision: str = "fp32") -> np.ndarray:
         """Descriptors (n, D) float32 of uint8 RGB patches (n, 3, H, W) (numpy or torch), eval mode.
 
         Runs an inference copy of the image branch (:func:`fold_batch_norm`, channels-last memory):
         the same descriptors to float rounding, faster on a CPU (``benchmarks/bench_embed.py``
-        measures by how much)."""
+        measures by how much). ``precision`` (:mod:`mmn.precision`): "fp32" (default: the same
+        descriptors on every machine), "bf16" autocast, or "auto" (bf16 where it is fast)."""
         branch = fold_batch_norm(self.image_branch).to(memory_format=torch.channels_last)
-        return self._embed(branch, patches, batch_size, progress, "patches", channels_last=True)
+        return self._embed(branch, patches, batch_size, progress, "patches", channels_last=True,
+                           precision=precision)
 
     @torch.no_grad()
-    def embed_volumes(self, volumes, batch_size: int = 256, progress: bool = False) -> np.ndarray:
-        """Descriptors (n, D) float32 of volumes (n, N, 3) float32 (numpy or torch), eval mode."""
-        return self._embed(self.point_branch, volumes, batch_size, progress, "volumes")
+    def embed_volumes(self, volumes, batch_size: int = 256, progress: bool = False,
+                      precision: str = "fp32") -> np.ndarray:
+        """Descriptors (n, D) float32 of volumes (n, N, 3) float32 (numpy or torch), eval mode;
+        ``precision`` as for :meth:`embed_patches`."""
+        return self._embed(self.point_branch, volumes, batch_size, progress, "volumes", precision=precision)
 
     def _embed(self, branch: nn.Module, data, batch_size: int, progress: bool, what: str,
-               channels_last: bool = False) -> np.ndarray:
+               channels_last: bool = False, precision: str = "fp32") -> np.ndarray:
         n = len(data)
         out = np.zeros((n, self.config.descriptor_dim), np.float32)
         was_training = self.training
         self.eval()
         try:
             starts = range(0, n, batch_size)
-            with torch.inference_mode():
+            with torch.inference_mode(), autocast(resolve_precision(precision, self.device), self.device):
                 for s in progress_bar(starts, desc=f"embed {what}", disable=not progress):
                     chunk = data[s:s + batch_size]
                     chunk = torch.from_numpy(np.ascontiguousarray(chunk)) if isinstance(chunk, np.ndarray) else chunk

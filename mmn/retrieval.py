@@ -21,6 +21,7 @@ import numpy as np
 from .checkpoint import model_digest
 from .dataset import _load_npy, DatasetInfo, load_test_queries
 from .errors import ConfigError
+from .precision import resolve_precision
 from .utils import atomic_path, progress
 
 
@@ -133,20 +134,20 @@ def stride_indices(n: int, frame_stride: int = 1) -> np.ndarray:
     return np.arange(0, int(n), int(frame_stride))
 
 
-def _embed(fn, data, dim: int, batch_size: int) -> np.ndarray:
+def _embed(fn, data, dim: int, batch_size: int, precision: str = "fp32") -> np.ndarray:
     if len(data) == 0:  # an empty database or an image without keypoints: no descriptors
         return np.zeros((0, dim), np.float32)
-    return np.asarray(fn(data, batch_size=batch_size), np.float32)
+    return np.asarray(fn(data, batch_size=batch_size, precision=precision), np.float32)
 
 
-def embed_volumes(model, volumes: np.ndarray, batch_size: int = 64) -> np.ndarray:
+def embed_volumes(model, volumes: np.ndarray, batch_size: int = 64, precision: str = "fp32") -> np.ndarray:
     """(K, D) float32 descriptors of volumes (K, num_points, 3); (0, D) for none."""
-    return _embed(model.embed_volumes, volumes, int(model.config.descriptor_dim), batch_size)
+    return _embed(model.embed_volumes, volumes, int(model.config.descriptor_dim), batch_size, precision)
 
 
 def embed_test_data(model, dataset_root, traversal: str | None = None, frame_stride: int = 1,
                     cache_dir=None, batch_size: int = 64, submaps=None, seed: int = 0,
-                    show_progress: bool | None = None) -> Iterator[SubmapDescriptors]:
+                    show_progress: bool | None = None, precision: str = "fp32") -> Iterator[SubmapDescriptors]:
     """Yield :class:`SubmapDescriptors` for every test submap of ``traversal`` (see
     :func:`evaluation_submaps`), embedding each submap's volumes once and every SIFT patch of the
     evaluated query images.
@@ -156,8 +157,11 @@ def embed_test_data(model, dataset_root, traversal: str | None = None, frame_str
     0.3-1 m apart) and ``cache_dir`` keeps the descriptors per submap in
     ``cache_dir/<model digest>/<run>/<submap>_s<stride>.npz`` (written atomically; a rerun with
     the same model and stride reads them back). Empty databases and images without keypoints give
-    (0, D) descriptor arrays, never an error.
+    (0, D) descriptor arrays, never an error. ``precision`` (:mod:`mmn.precision`): "fp32" (the
+    default: the same descriptors on every machine), "bf16" or "auto" (bf16 where the CPU has
+    bf16 units); a bf16 cache is kept apart (``<digest>-bf16``).
     """
+    precision = resolve_precision(precision, model.device)
     units = list(submaps) if submaps is not None else evaluation_submaps(dataset_root, traversal)
     dim = int(model.config.descriptor_dim)
     digest = model_digest(model) if cache_dir is not None else None
@@ -172,14 +176,16 @@ def embed_test_data(model, dataset_root, traversal: str | None = None, frame_str
         first = queries[0]
         path = None
         if cache_dir is not None:
-            path = Path(cache_dir) / digest / run / f"{int(submap):03d}_s{int(frame_stride)}.npz"
+            key = digest if precision == "fp32" else f"{digest}-{precision}"
+            path = Path(cache_dir) / key / run / f"{int(submap):03d}_s{int(frame_stride)}.npz"
         cached = _read_cache(path, [q.image_id for q in queries], [len(q.keypoints) for q in queries],
                              len(first.points3d), dim)
         if cached is not None:
             vol, pats = cached
         else:
-            vol = _embed(model.embed_volumes, first.volumes, dim, batch_size)
-            pats = [_embed(model.embed_patches, q.patches() if len(q.keypoints) else [], dim, batch_size)
+            vol = _embed(model.embed_volumes, first.volumes, dim, batch_size, precision)
+            pats = [_embed(model.embed_patches, q.patches() if len(q.keypoints) else [], dim, batch_size,
+                           precision)
                     for q in progress(queries, desc=f"patches {run} {submap}", leave=False,
                                       disable=quiet)]
             if path is not None:

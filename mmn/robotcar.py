@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import DataFormatError, MissingFileError, OutOfRangeError
+from .errors import ConfigError, DataFormatError, MissingFileError, OutOfRangeError
 from .geometry import (invert_se3, make_se3, quat_from_rotation, rotation_from_quat, se3_from_xyzrpy,
                        slerp, xyzrpy_from_se3)
 from .utils import atomic_path
@@ -393,6 +393,13 @@ def write_raw_image(path: str | os.PathLike, rgb: np.ndarray, pattern: str = "rg
 G_CAMERA_IMAGE = np.array([[0, 0, 1, 0], [1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 0, 1]], dtype=np.float64)
 
 
+#: Which projections :meth:`CameraModel.project` counts as inside a (height H, width W) image.
+IN_IMAGE_RULES = {
+    "kit": "depth > 0, 0.5 <= u <= W - 0.5, 0.5 <= v <= H - 0.5 (every stage of the kit)",
+    "sdk": "depth >= 0, 0.5 <= u <= W, 0.5 <= v <= H (the Oxford SDK's CameraModel.project)",
+}
+
+
 @dataclass
 class CameraModel:
     """A RobotCar camera model: pinhole intrinsics, ``G_camera_image`` and the undistortion LUT.
@@ -420,20 +427,37 @@ class CameraModel:
         G_inv = invert_se3(self.G_camera_image)
         return np.asarray(points_camera, dtype=np.float64) @ G_inv[:3, :3].T + G_inv[:3, 3]
 
-    def project(self, points_camera: np.ndarray, image_size: tuple[int, int]):
+    def project(self, points_camera: np.ndarray, image_size: tuple[int, int], rule: str = "kit"):
         """Project camera-frame points -> ``(uv (N, 2), depth (N,), visible (N,) bool)``.
 
-        ``image_size`` is ``(height, width)``; ``visible`` keeps ``depth > 0`` and
-        ``0.5 <= u <= W - 0.5``, ``0.5 <= v <= H - 0.5`` (the SDK's rule). ``depth`` is the
-        image-frame z (distance along the optical axis).
+        ``image_size`` is ``(height, width)``; ``depth`` is the image-frame z (distance along the
+        optical axis). Which points are ``visible`` (:data:`IN_IMAGE_RULES`):
+
+        - ``"kit"`` (every stage of the kit): ``depth > 0`` and ``0.5 <= u <= W - 0.5``,
+          ``0.5 <= v <= H - 0.5``. With 0-based pixel centres the image covers
+          ``-0.5 <= u <= W - 0.5``, so this rule leaves out a half-pixel band along the left and top
+          edges, and keeps the right and bottom edges exactly.
+        - ``"sdk"`` (the Oxford SDK's ``CameraModel.project``): ``depth >= 0`` and ``0.5 <= u <= W``,
+          ``0.5 <= v <= H``: the same left and top edges, plus a half-pixel band beyond the right
+          and bottom edges and points at depth 0.
+
+        So the kit's visible points are a subset of the SDK's; the difference is exactly the points
+        with ``W - 0.5 < u <= W`` or ``H - 0.5 < v <= H`` (a point at depth 0 projects to infinity
+        or NaN, inside neither), tested on the fixture.
         """
+        if rule not in IN_IMAGE_RULES:
+            raise ConfigError(f"unknown in-image rule {rule!r}; choose from {sorted(IN_IMAGE_RULES)}")
         q = self.to_image_frame(points_camera)
         z = q[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             u = self.fx * q[:, 0] / z + self.cx
             v = self.fy * q[:, 1] / z + self.cy
         h, w = image_size
-        visible = (z > 0) & (u >= 0.5) & (u <= w - 0.5) & (v >= 0.5) & (v <= h - 0.5)
+        with np.errstate(invalid="ignore"):
+            if rule == "kit":
+                visible = (z > 0) & (u >= 0.5) & (u <= w - 0.5) & (v >= 0.5) & (v <= h - 0.5)
+            else:
+                visible = (z >= 0) & (u >= 0.5) & (u <= w) & (v >= 0.5) & (v <= h)
         return np.stack([u, v], axis=1), z, visible
 
     def rays(self, uv: np.ndarray) -> np.ndarray:

@@ -67,6 +67,7 @@ from .configs import Config
 from .checkpoint import (CHECKPOINT_FORMAT, export_checkpoint, load_model_state, parameter_hash,
                          read_checkpoint, save_checkpoint)
 from .network import MatchNet, ModelConfig
+from .precision import autocast, PRECISIONS, resolve_precision
 from .retrieval import chance_recall_at_k, rank_of_true, recall_at_k, top_k
 from .synthetic_triplets import SyntheticRetrievalSet, SyntheticTriplets
 from .utils import (atomic_path, derive_seed, progress, rng, run_stage, write_json_atomic,
@@ -119,9 +120,12 @@ class TrainConfig(Config):
     val_split: str = "val"
     checkpoint_every: int = 500           # also write last.pt every N steps (0 = only at epoch ends)
     device: str = "auto"                  # "auto", "cpu", "cuda"
+    precision: str = "auto"               # "auto" (bf16 where fast, mmn.precision), "fp32", "bf16"
     progress: bool = True
 
     def validate(self):
+        if self.precision not in PRECISIONS:
+            raise ConfigError(f"unknown precision {self.precision!r}; choose from {PRECISIONS}")
         if self.preset not in TRAINING_DEFAULTS:
             raise ConfigError(f"unknown preset {self.preset!r}; choose one of {list(TRAINING_DEFAULTS)}")
 
@@ -648,10 +652,11 @@ def read_resume_checkpoint(cfg: TrainConfig, run_dir: Path) -> dict | None:
         return None
     ckpt = read_checkpoint(run_dir / "last.pt", map_location="cpu")
     # the stored configuration wins, except the fields that do not change a step
-    stored = TrainConfig(**{**ckpt["train_config"], "progress": cfg.progress})
+    stored = TrainConfig(**{"precision": "fp32", **ckpt["train_config"], "progress": cfg.progress})
     diffs = [f"{f.name}: run {getattr(stored, f.name)!r}, now {getattr(cfg, f.name)!r}"
              for f in dataclasses.fields(cfg)
-             if f.name not in RESUMABLE_CHANGES and getattr(stored, f.name) != getattr(cfg, f.name)]
+             if f.name not in RESUMABLE_CHANGES and getattr(stored, f.name) != getattr(cfg, f.name)
+             and not (f.name == "precision" and cfg.precision == "auto")]     # auto: the run's own
     if diffs:
         raise ConfigError("--resume with a different configuration than the run in "
                           f"{run_dir}: " + "; ".join(diffs))
@@ -692,6 +697,12 @@ def start_run(cfg: TrainConfig, ddp: Dist, dataset=None, val_set=None, command: 
     run_dir = Path(cfg.out)
     command = command or cfg.command_line()
     ckpt = read_resume_checkpoint(cfg, run_dir)
+    # the precision is resolved once, on the machine that starts the run, and stored with it, so a
+    # resume elsewhere computes the same steps (runs from before the option were fp32)
+    if ckpt is not None and cfg.precision == "auto":
+        cfg = cfg.replace(precision=ckpt["train_config"].get("precision", "fp32"))
+    else:
+        cfg = cfg.replace(precision=resolve_precision(cfg.precision, ddp.device))
     if ckpt is None:
         model_config, commands = cfg.model_config(), [command]
     else:
@@ -791,7 +802,9 @@ def train_step(state: RunState, epoch: int, batch: dict) -> dict:
     anchor = anchor.to(ddp.device, non_blocking=True)
     positive = positive.to(ddp.device, non_blocking=True)
     negative = negative.to(ddp.device, non_blocking=True)
-    p, q_pos, q_neg = state.net(anchor, positive, negative)
+    with autocast(cfg.precision, ddp.device):          # bf16 matrix units where the run chose them
+        p, q_pos, q_neg = state.net(anchor, positive, negative)
+    p, q_pos, q_neg = p.float(), q_pos.float(), q_neg.float()   # the loss in fp32 (a no-op in fp32)
     loss, d_pos, d_neg = network.triplet_loss(
         p, q_pos, q_neg, alpha=cfg.alpha, hard_negatives=cfg.hard_negatives,
         volume_id=batch.get("volume_id"), neg_volume_id=batch.get("neg_volume_id"),
@@ -970,6 +983,9 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--val-split", default="val", help="the dataset split used for validation")
     p.add_argument("--checkpoint-every", type=int, default=500, help="also write last.pt every N steps (0: epoch ends)")
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    p.add_argument("--precision", default="auto", choices=PRECISIONS,
+                   help="auto: bf16 autocast where the hardware has bf16 units (AMX CPUs, CUDA), else fp32; "
+                        "chosen when the run starts and kept on resume (default auto; $MMN_PRECISION overrides auto)")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
     p.add_argument("--export", metavar="CHECKPOINT", default=None,
                    help="instead of training: write an inference-only fp16 copy of CHECKPOINT to --out")

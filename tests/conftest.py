@@ -3,12 +3,17 @@ needs them, so that no test depends on what an earlier run left in the cache."""
 
 from __future__ import annotations
 
+import os
 import warnings
 
 import pytest
 
 from mmn import dataset as D, world as W
 from mmn.errors import MMNWarning
+
+# The suite computes in fp32 on every machine ("auto" would pick bf16 on AMX CPUs); the precision
+# tests ask for bf16 and for "auto" explicitly.
+os.environ.setdefault("MMN_PRECISION", "fp32")
 
 
 @pytest.fixture(scope="session")

@@ -425,3 +425,42 @@ def test_worker_processes_give_the_same_records(info, checkpoint):
     assert len(inline) == len(pooled) > 0 and inline == pooled
     with pytest.raises(ConfigError):
         E.resolve_workers(0, 3)
+    # the cross rows for some estimators only: the same records for those, none for the others
+    ev = E.evaluate(info.root, model, protocols=("honest", "random", "prior", "sift_map"),
+                    estimators=("vote", "magsac"), settings=FAST, frame_stride=16, show_progress=False,
+                    cross_traversal=L.CrossTraversalConfig(estimators=("vote",)), workers=1)
+    vote_only = [{k: v for k, v in r.to_dict().items() if k != "time_s"} for r in ev.records]
+    assert vote_only == [r for r in inline if not (r["protocol"].startswith("cross_") and r["estimator"] == "magsac")]
+    with pytest.raises(ConfigError):
+        E.evaluate(info.root, model, estimators=("magsac",), frame_stride=64, show_progress=False,
+                   cross_traversal=L.CrossTraversalConfig(estimators=("vote",)))
+
+
+def test_paper_exact_runs_the_authors_evaluation_on_an_authors_code_dataset(info, checkpoint, tmp_path, capsys):
+    """--paper-exact: refused on a dataset with the paper's 3 px ground truth; on one mined with
+    the authors' code's values it runs EPnP on the oracle-filtered pairs and reports the
+    Euler-norm gate over the evaluated frames, with the honest and floor rows under the same gate."""
+    with pytest.raises(ConfigError, match="authors-code"):
+        E.main(["--dataset", str(info.root), "--checkpoint", str(checkpoint), "--paper-exact", "--no-progress"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", MMNWarning)
+        authors = D.build_dataset(info.world_path, tmp_path / "authors", conf="authors-code", held_out_only=True,
+                                  show_progress=False).path
+    out = tmp_path / "ev"
+    assert E.main(["--dataset", str(authors), "--checkpoint", str(checkpoint), "--paper-exact",
+                   "--frame-stride", "16", "--out", str(out), "--no-progress"]) == 0
+    res = json.loads((out / "results.json").read_text())
+    pe = res["paper_exact"]
+    assert res["estimator"] == "epnp" and res["info"]["settings"]["k"] == 5
+    assert set(res["protocols"]) == set(E.PAPER_EXACT_PROTOCOLS)
+    paper = res["protocols"]["paper"]
+    assert pe["evaluated"] == paper["evaluated"] <= pe["frames"] == paper["frames"]
+    assert pe["successes"] == paper["successes_authors"]
+    if pe["evaluated"]:
+        assert pe["success_rate_evaluated"] == pytest.approx(pe["successes"] / pe["evaluated"])
+    assert pe["success_rate"] == pytest.approx(pe["successes"] / pe["frames"])
+    assert set(pe["beside"]) == {"honest", "oracle", "random", "prior at (10 m, 45 deg)"}
+    recs = [r for r in json.loads((out / "records.json").read_text()) if r["protocol"] == "paper"]
+    gate = [r["t_m"] is not None and r["t_m"] <= 10.0 and r["r_euler_rad"] <= 0.8 for r in recs]
+    assert sum(gate) == pe["successes"]
+    assert "paper-exact" in capsys.readouterr().out

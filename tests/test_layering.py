@@ -49,7 +49,7 @@ def test_the_checker_finds_what_it_is_for(tmp_path):
 def test_declared_layers_parses_the_package_docstring():
     layers = layering.declared_layers()
     assert list(layers)[0] == "foundations" and list(layers)[-1] == "top"
-    assert layers["model"] == ["network", "checkpoint", "synthetic_triplets"]
+    assert layers["model"] == ["precision", "network", "checkpoint", "synthetic_triplets"]
     with pytest.raises(StopIteration):
         layering.declared_layers("no table here")
 

@@ -252,3 +252,56 @@ def test_extrinsics_and_rig_conventions(tmp_path):
 def test_errors_are_mmn_errors():
     assert issubclass(DataFormatError, MMNError) and issubclass(OutOfRangeError, MMNError)
     assert issubclass(MissingFileError, FileNotFoundError)
+
+
+def test_in_image_rules_of_the_kit_and_the_sdk_differ_as_documented_on_the_fixture():
+    """CameraModel.project's two in-image rules on the fixture's own Lidar points and camera: the
+    kit's visible points are a subset of the SDK's, and the SDK keeps exactly the extra half-pixel
+    bands along the right and bottom edges."""
+    from pathlib import Path
+
+    fixture = Path(__file__).resolve().parent.parent / "data" / "fixture"
+    run = rc.RobotCarRun(next(p for p in sorted(fixture.iterdir()) if (p / "lms_front").is_dir()))
+    cam = run.cameras[0]
+    model = run.camera_model(cam)
+    t_img = int(run.timestamps(cam)[len(run.timestamps(cam)) // 2])
+    h, w = run.image(cam, t_img).shape[:2]
+    lidar_ts = run.timestamps("lms_front")
+    picked = lidar_ts[::max(1, len(lidar_ts) // 300)]
+    world = []
+    for t, T in zip(picked, run.laser_poses(picked)):
+        xyr = run.scan(int(t))
+        world.append(np.c_[xyr[:, :2], np.zeros(len(xyr))] @ T[:3, :3].T + T[:3, 3])
+    T_wc = run.camera_poses(cam, [t_img])[0]
+    lidar_cam = (np.concatenate(world) - T_wc[:3, 3]) @ T_wc[:3, :3]
+    # and points placed on every edge band (real points rarely fall within half a pixel of an edge)
+    edge = np.array([-0.25, 0.25, 0.5, 0.75, w - 0.75, w - 0.5, w - 0.25, w, w + 0.25])
+    side = np.linspace(-1.0, h + 1.0, 41)
+    uv = np.r_[np.array(np.meshgrid(edge, side)).reshape(2, -1).T,
+               np.array(np.meshgrid(np.linspace(-1.0, w + 1.0, 41),
+                                    edge * h / w)).reshape(2, -1).T]
+    uv = np.r_[uv, np.c_[np.linspace(-1, w + 1, 25), np.full(25, h - 0.25)],
+               np.c_[np.linspace(-1, w + 1, 25), np.full(25, h)]]
+    z = 7.0
+    q = np.c_[(uv[:, 0] - model.cx) / model.fx * z, (uv[:, 1] - model.cy) / model.fy * z, np.full(len(uv), z)]
+    edge_cam = q @ model.G_camera_image[:3, :3].T + model.G_camera_image[:3, 3]
+    pts = np.r_[lidar_cam, edge_cam, [[-5.0, 0.0, 0.0]]]         # and one behind the camera
+
+    uv_kit, depth, kit = model.project(pts, (h, w))
+    uv_sdk, depth_sdk, sdk = model.project(pts, (h, w), rule="sdk")
+    np.testing.assert_array_equal(uv_kit, uv_sdk)
+    np.testing.assert_array_equal(depth, depth_sdk)
+    u, v = uv_kit.T
+    assert kit[:len(lidar_cam)].sum() > 100                    # the camera sees the fixture's street
+    assert not (kit & ~sdk).any()                              # the kit's rule is the stricter one
+    band = (u > w - 0.5) | (v > h - 0.5)
+    np.testing.assert_array_equal(sdk & ~kit, sdk & band)      # the whole difference: the two bands
+    assert (sdk & ~kit).sum() > 20
+    for rule, inside in (("kit", kit), ("sdk", sdk)):         # the documented rules themselves
+        hi_u, hi_v = (w - 0.5, h - 0.5) if rule == "kit" else (w, h)
+        with np.errstate(invalid="ignore"):
+            want = (depth > 0) & (u >= 0.5) & (u <= hi_u) & (v >= 0.5) & (v <= hi_v)
+        np.testing.assert_array_equal(inside, want)
+    assert set(rc.IN_IMAGE_RULES) == {"kit", "sdk"}
+    with pytest.raises(MMNError):
+        model.project(pts, (h, w), rule="opencv")

@@ -50,15 +50,19 @@ class CrossTraversalConfig(Config):
 
     ``map_run``: the traversal whose Lidar map the queries are localised in (None: the first mapping
     traversal). ``position_sigma_m``: the coarse position prior's horizontal error, 1 sigma per axis
-    (a consumer GPS in a street; the INS position plus this error).
+    (a consumer GPS in a street; the INS position plus this error). ``estimators``: which of the
+    evaluation's estimators also run the cross rows (None: all).
     """
 
     map_run: str | None = None
     position_sigma_m: float = 5.0
+    estimators: tuple | None = None     # the estimators of the cross rows (None: every one evaluated)
 
     def validate(self):
         if not self.position_sigma_m >= 0:
             raise ConfigError(f"position_sigma_m must be >= 0, got {self.position_sigma_m}")
+        if self.estimators is not None and not len(self.estimators):
+            raise ConfigError("estimators of the cross rows: None (all) or at least one")
 
 
 @dataclass

@@ -33,7 +33,9 @@ def summarize(records: Iterable, gates: Sequence[tuple[float, float]] = GATES) -
     evaluated on the same frames compare directly; ``success_rate_evaluated`` excludes skipped
     frames (the paper's denominator is not documented). ``median_*`` are over frames with a pose
     (``localised``); ``mean_*_success``/``median_*_success`` over successful frames at the paper's
-    gate, as the paper averages. ``success_rate_authors`` uses their Euler-norm gate (10 m, 0.8 rad).
+    gate, as the paper averages. ``*_authors`` use the authors' Euler-norm gate (10 m, 0.8 rad):
+    ``success_rate_authors`` over all frames, ``success_rate_authors_evaluated`` over the evaluated
+    ones, the means (translation, Euler-norm rotation) over its successes.
     ``frames_with_4_correct(_rate)``: frames whose candidates hold at least 4 ground-truth-correct
     matches -- the most that any outlier filter or RANSAC could localise from these candidates
     (a diagnostic; the protocol itself never looks at ground truth).
@@ -53,6 +55,7 @@ def summarize(records: Iterable, gates: Sequence[tuple[float, float]] = GATES) -
     skipped = int((status == "skipped").sum())
     evaluated = n - skipped
     ok = within_gate(t, r, PAPER_GATE) if n else np.zeros(0, bool)
+    ok_authors = (t <= PAPER_GATE[0]) & (e <= AUTHORS_EULER_GATE_RAD)
     inl = np.array([x.num_inliers for x in recs], np.float64)
     times = np.array([x.time_s for x in recs if x.status != "skipped"], np.float64)
     fails: dict[str, int] = {}
@@ -75,7 +78,11 @@ def summarize(records: Iterable, gates: Sequence[tuple[float, float]] = GATES) -
         "successes": int(ok.sum()),
         "success_rate": _rate(ok.sum(), n),
         "success_rate_evaluated": _rate(ok.sum(), evaluated),
-        "success_rate_authors": _rate(((t <= PAPER_GATE[0]) & (e <= AUTHORS_EULER_GATE_RAD)).sum(), n),
+        "success_rate_authors": _rate(ok_authors.sum(), n),
+        "successes_authors": int(ok_authors.sum()),
+        "success_rate_authors_evaluated": _rate(ok_authors.sum(), evaluated),
+        "mean_t_m_success_authors": _stat(np.mean, t[ok_authors]),
+        "mean_r_euler_deg_success_authors": _stat(np.mean, np.degrees(e[ok_authors])),
         "gates": [{"t_m": g[0], "r_deg": g[1], "successes": int(within_gate(t, r, g).sum()),
                    "success_rate": _rate(within_gate(t, r, g).sum(), n)} for g in gates],
         **{gate_key(g): _rate(within_gate(t, r, g).sum(), n) for g in gates[1:]},
@@ -100,7 +107,9 @@ def summarize(records: Iterable, gates: Sequence[tuple[float, float]] = GATES) -
         mean = np.mean(np.array(shares, np.float64), axis=0)
         out.update(expected_over_draws=True, successes=int(round(float(mean[0]) * n)),
                    success_rate=float(mean[0]), success_rate_evaluated=float(mean[0]),
-                   success_rate_authors=None, mean_t_m_success=None, mean_r_deg_success=None,
+                   success_rate_authors=None, successes_authors=None, success_rate_authors_evaluated=None,
+                   mean_t_m_success_authors=None, mean_r_euler_deg_success_authors=None,
+                   mean_t_m_success=None, mean_r_deg_success=None,
                    median_t_m_success=None, median_r_deg_success=None, mean_r_euler_deg_success=None,
                    mean_inliers_success=None,
                    gates=[{"t_m": g[0], "r_deg": g[1], "successes": int(round(float(m) * n)),
