@@ -76,9 +76,16 @@ class Evaluation:
     def summary(self, protocol: str, estimator: str | None = None) -> dict:
         return summarize(self.select(protocol, estimator or self.estimators[0]))
 
+    def protocols_of(self, estimator: str) -> list[str]:
+        """The protocols ``estimator`` ran: all, but the cross rows only for the cross rows' estimators."""
+        cross = self.info.get("cross_estimators")
+        return [p for p in self.protocols
+                if not (p in CROSS_PROTOCOLS and cross is not None and estimator not in cross)]
+
     def summaries(self, estimator: str | None = None) -> dict[str, dict]:
         """``{protocol: summary}`` for one estimator (default: the first)."""
-        return {p: self.summary(p, estimator) for p in self.protocols}
+        est = estimator or self.estimators[0]
+        return {p: self.summary(p, est) for p in self.protocols_of(est)}
 
     def table(self, estimator: str | None = None, markdown: bool = True, by_traversal: bool = True) -> str:
         """A Table I-style table: one row per (traversal, protocol), then the totals."""
@@ -89,7 +96,7 @@ class Evaluation:
         if by_traversal and len(trav) > 1:
             for (t, p), g in group_records(recs, ("traversal", "protocol")).items():
                 rows[(t, PROTOCOL_SHORT.get(p, p))] = summarize(g)
-        for p in self.protocols:
+        for p in self.protocols_of(est):
             rows[("all" if len(trav) > 1 else (trav[0] if trav else "-"), PROTOCOL_SHORT.get(p, p))] = \
                 self.summary(p, est)
         return format_table(rows, markdown=markdown)
@@ -323,6 +330,7 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
             "protocols": list(protocols) + (list(CROSS_PROTOCOLS) if cross is not None else []),
             "estimators": list(estimators), "settings": cfg.to_dict(),
             "cross_traversal": None if cross is None else cross.info(),
+            "cross_estimators": None if cross is None else list(cross_estimators),
             "reference_pose": "INS pose of the query in the submap frame (as the paper)",
             "sift_map": asdict(sift_map or SiftMapConfig()) if "sift_map" in protocols else None,
             "vote": vote_info,

@@ -430,6 +430,8 @@ def test_worker_processes_give_the_same_records(info, checkpoint):
                     estimators=("vote", "magsac"), settings=FAST, frame_stride=16, show_progress=False,
                     cross_traversal=L.CrossTraversalConfig(estimators=("vote",)), workers=1)
     vote_only = [{k: v for k, v in r.to_dict().items() if k != "time_s"} for r in ev.records]
+    assert "cross_honest" in ev.summaries("vote") and "cross_honest" not in ev.summaries("magsac")
+    assert "other drive" not in ev.table("magsac", markdown=False)
     assert vote_only == [r for r in inline if not (r["protocol"].startswith("cross_") and r["estimator"] == "magsac")]
     with pytest.raises(ConfigError):
         E.evaluate(info.root, model, estimators=("magsac",), frame_stride=64, show_progress=False,
