@@ -63,6 +63,9 @@ DEFAULT_PRESET = "small"
 DEFAULT_MAX_FRAMES = 100
 #: The first estimator's numbers are results.json's ``protocols``; every one is in ``by_estimator``.
 DEFAULT_ESTIMATORS = ("vote", "magsac")
+#: The rows in another drive's map for the first estimator only (``vote``): ``magsac``'s sit at their
+#: floor there and cost a fifth of the evaluation (``--cross-estimators all`` adds them).
+DEFAULT_CROSS_TRAVERSAL = L.CrossTraversalConfig(estimators=DEFAULT_ESTIMATORS[:1])
 
 
 def default_out(world_name: str) -> Path:
@@ -74,12 +77,13 @@ def run_demo(preset: str = DEFAULT_PRESET, seed: int = 0, out=None, checkpoint=N
              dataset_dir=None, max_frames: int | None = DEFAULT_MAX_FRAMES, frame_stride: int | None = None,
              estimators=DEFAULT_ESTIMATORS, protocols=None, k: int | None = None, settings: str | None = None,
              show_progress: bool | None = None, log=print,
-             cross_traversal: L.CrossTraversalConfig | None = L.CrossTraversalConfig(),
+             cross_traversal: L.CrossTraversalConfig | None = DEFAULT_CROSS_TRAVERSAL,
              precision: str = "fp32") -> dict:
     """Everything :mod:`mmn.demo` describes; returns the ``results.json`` content.
 
-    ``cross_traversal`` (default: the first mapping traversal's map, a 5 m position prior) also
-    localises the same query images in another drive's map; None: the paper's same-drive protocol only.
+    ``cross_traversal`` (default :data:`DEFAULT_CROSS_TRAVERSAL`: the first mapping traversal's map, a
+    5 m position prior, ``vote`` only) also localises the same query images in another drive's map;
+    None: the paper's same-drive protocol only.
     ``precision`` of the embedding (:mod:`mmn.precision`; fp32: the same numbers on every machine).
 
     The world is ``dataset_dir``'s, else ``world_dir``, else the ``preset`` world of ``seed``
@@ -185,7 +189,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     ap.add_argument("--localization-preset", dest="settings", default=None,
                     choices=configs.names("localization"), help="named localisation settings (default kit)")
     ap.add_argument("--settings", dest="settings", help=argparse.SUPPRESS)   # the name before
-    add_cross_traversal_arguments(ap, default_on=True)
+    add_cross_traversal_arguments(ap, default_on=True, default_estimators="first")
     ap.add_argument("--precision", default="fp32", choices=PRECISIONS,
                     help="embedding precision: fp32 (default: the same numbers on every machine), bf16, or "
                          "auto (bf16 where the CPU has bf16 units: faster there)")
@@ -197,13 +201,13 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     args = build_parser(prog).parse_args(argv)
     if args.no_progress:
         os.environ["MMN_PROGRESS"] = "0"
+    estimators = tuple(e.strip() for e in args.estimator.split(",") if e.strip())
     run_demo(preset=args.world_preset, seed=args.world_seed, out=args.out, checkpoint=args.checkpoint,
              world_dir=args.world or args.legacy_path, dataset_dir=args.dataset,
              max_frames=None if args.all_frames else args.max_frames,
              frame_stride=1 if args.all_frames else args.frame_stride,
-             estimators=tuple(e.strip() for e in args.estimator.split(",") if e.strip()),
-             k=args.k, settings=args.settings, show_progress=False if args.no_progress else None,
-             cross_traversal=cross_traversal_config(args), precision=args.precision)
+             estimators=estimators, k=args.k, settings=args.settings, show_progress=False if args.no_progress else None,
+             cross_traversal=cross_traversal_config(args, estimators), precision=args.precision)
     return 0
 
 

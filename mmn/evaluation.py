@@ -454,8 +454,9 @@ def paper_exact_summary(ev: Evaluation) -> dict:
                        **({"prior at (10 m, 45 deg)": s["prior"]["success_rate"]} if "prior" in s else {})}}
 
 
-def add_cross_traversal_arguments(ap, default_on: bool) -> None:
-    """``--cross-traversal`` (or ``--no-cross-traversal``), ``--map-run``, ``--position-sigma-m``."""
+def add_cross_traversal_arguments(ap, default_on: bool, default_estimators: str = "all") -> None:
+    """``--cross-traversal`` (or ``--no-cross-traversal``), ``--map-run``, ``--position-sigma-m``,
+    ``--cross-estimators`` (``default_estimators``: comma-separated, or ``all``)."""
     g = ap.add_argument_group("cross-traversal localisation (the same queries in another drive's map)")
     if default_on:
         g.add_argument("--no-cross-traversal", action="store_true",
@@ -469,17 +470,29 @@ def add_cross_traversal_arguments(ap, default_on: bool) -> None:
     g.add_argument("--position-sigma-m", type=float, default=defaults.position_sigma_m,
                    help="the coarse position prior's horizontal error, 1 sigma per axis "
                         f"(default {defaults.position_sigma_m:g} m)")
-    g.add_argument("--cross-estimators", default=None,
-                   help="comma-separated estimators of the cross rows (default: every one evaluated)")
+    g.add_argument("--cross-estimators", default=default_estimators,
+                   help="the cross rows' estimators: comma-separated, 'all' (every one evaluated) or "
+                        f"'first' (the first of --estimator) (default {default_estimators})")
 
 
-def cross_traversal_config(args) -> CrossTraversalConfig | None:
-    """The :class:`CrossTraversalConfig` of parsed arguments, or None when it is off."""
+def cross_traversal_config(args, estimators: Sequence[str] = ()) -> CrossTraversalConfig | None:
+    """The :class:`CrossTraversalConfig` of parsed arguments, or None when it is off.
+
+    ``--cross-estimators``: ``all`` (every evaluated estimator), ``first`` (the first of
+    ``estimators``, the one results.json's ``protocols`` report) or a comma-separated list.
+    """
     on = getattr(args, "cross_traversal", False) or not getattr(args, "no_cross_traversal", True)
-    chosen = getattr(args, "cross_estimators", None)
-    estimators = tuple(e.strip() for e in chosen.split(",") if e.strip()) if chosen else None
+    chosen = (getattr(args, "cross_estimators", None) or "all").strip()
+    if chosen == "all":
+        cross = None
+    elif chosen == "first":
+        if not estimators:
+            raise ConfigError("--cross-estimators first: no estimator is evaluated")
+        cross = (estimators[0],)
+    else:
+        cross = tuple(e.strip() for e in chosen.split(",") if e.strip())
     return CrossTraversalConfig(map_run=args.map_run, position_sigma_m=args.position_sigma_m,
-                                estimators=estimators) if on else None
+                                estimators=cross) if on else None
 
 
 def build_parser(prog: str | None = None):
@@ -543,7 +556,7 @@ def main(argv=None, prog: str | None = None) -> int:
                   settings=args.settings, k=args.k, frame_stride=args.frame_stride,
                   cache_dir=out / "descriptors", show_progress=False if args.no_progress else None,
                   likelihood=likelihood, imu_tilt_sigma_deg=args.imu_tilt_sigma_deg,
-                  cross_traversal=cross_traversal_config(args),
+                  cross_traversal=cross_traversal_config(args, estimators),
                   sift_likelihood=None if args.sift_likelihood == "none" else args.sift_likelihood,
                   workers=args.workers, precision=args.precision)
     if args.paper_exact:

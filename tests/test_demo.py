@@ -78,9 +78,13 @@ def test_results_json_shape(demo_run):
         assert (out / f).stat().st_size > 0
     assert "honest" in log and "SIFT map" in log and "oracle" in log
     assert f"evaluating {n} of" in log
+    # the demo's rows in another drive's map: its first estimator's only (--cross-estimators all adds the rest)
+    assert on_disk["info"]["cross_estimators"] == ["vote"]
+    assert not any(p.startswith("cross_") for p in on_disk["by_estimator"]["magsac"])
     records = json.loads((out / "records.json").read_text())
     assert on_disk["estimator"] == "vote" and set(on_disk["by_estimator"]) == set(demo.DEFAULT_ESTIMATORS)
-    assert len(records) == 9 * n * len(demo.DEFAULT_ESTIMATORS)
+    # six same-drive protocols per estimator, three cross ones for vote
+    assert len(records) == 6 * n * len(demo.DEFAULT_ESTIMATORS) + 3 * n
     assert not list(out.glob(".*.tmp*"))        # nothing half-written
     # frames whose top-K candidates hold >= 4 correct matches, from the records
     honest = on_disk["protocols"]["honest"]
@@ -466,3 +470,16 @@ def test_paper_exact_runs_the_authors_evaluation_on_an_authors_code_dataset(info
     gate = [r["t_m"] is not None and r["t_m"] <= 10.0 and r["r_euler_rad"] <= 0.8 for r in recs]
     assert sum(gate) == pe["successes"]
     assert "paper-exact" in capsys.readouterr().out
+
+
+def test_cross_estimators_argument():
+    """--cross-estimators: 'first' (the demo's default), 'all' (evaluate's) or a list."""
+    def config(argv, estimators, parser=demo.build_parser):
+        return E.cross_traversal_config(parser().parse_args(argv), estimators)
+    assert config([], ("vote", "magsac")).estimators == ("vote",)
+    assert config([], ("magsac",)).estimators == ("magsac",)
+    assert config(["--cross-estimators", "all"], ("vote", "magsac")).estimators is None
+    assert config(["--cross-estimators", "magsac, vote"], ("vote",)).estimators == ("magsac", "vote")
+    assert config(["--no-cross-traversal"], ("vote",)) is None
+    assert config(["--cross-traversal"], ("vote", "magsac"), E.build_parser).estimators is None
+    assert config([], ("vote",), E.build_parser) is None
