@@ -8,7 +8,7 @@ its layer, only from the modules listed before it (``tests/test_layering.py`` ke
 layer         modules
 ============  ======================================================================================
 foundations   errors, utils, configs, geometry, classes, pointcloud
-data          robotcar, scene, world, world_comparison, inputs, lidar_map
+data          robotcar, scene, world, world_comparison, sources, inputs, lidar_map
 mining        keypoints, mining, dataset
 model         precision, network, checkpoint, synthetic_triplets
 cores         retrieval, pose_voting, localize
@@ -23,7 +23,8 @@ What each holds, and its notebook:
   SE3, rotations, projection; ``classes`` the semantic classes; ``pointcloud`` point-cloud files.
 * ``robotcar`` the Oxford RobotCar readers and writers (01); ``scene`` the procedural city (01);
   ``world`` the simulated RobotCar rig driving it (01); ``world_comparison`` do two worlds agree
-  within tolerances; ``inputs`` the command-line convention for inputs, a world from a folder or
+  within tolerances; ``sources`` a run source: a world or Oxford RobotCar run folders (the
+  latter without ground truth); ``inputs`` the command-line convention for inputs, a world from a folder or
   a preset, the thread budget; ``lidar_map`` push-broom scans + INS -> 60 m submaps, ground
   removed (01).
 * ``keypoints`` ISS and SIFT (02); ``mining`` 2D-3D correspondence mining (03); ``dataset`` the

@@ -26,7 +26,7 @@ from .localize.sift_map import SIFT_LIKELIHOOD_NAME, sift_map_distances, sift_ma
 from .pose_voting import likelihood_path, MatchLikelihood, rank_quantiles
 from .retrieval import embed_test_data, evaluation_submaps, pairwise_sq_distances, stride_indices
 from .utils import progress, run_stage
-from .world import World
+from .sources import open_source
 
 
 def fit_match_likelihood(model, dataset_root, *, traversal: str = "mapping", frame_stride: int = 3,
@@ -85,7 +85,7 @@ def fit_sift_map_likelihood(dataset_root, config: SiftMapConfig | None = None, *
     units = _validation_units(dataset_root, info, "mapping")
     test_run = info.meta["world"].get("test_run")
     mapping_runs = [r for r in info.meta["world"]["runs"] if r != test_run]
-    world = World(info.world_path)
+    world = open_source(info.world_path)
     quantiles, frames, views = [], 0, 0
     quiet = True if show_progress is False else None
     for run, submap in progress(units, desc="validation submaps (SIFT map)", disable=quiet):

@@ -53,7 +53,7 @@ from .checkpoint import load_checkpoint, resolve_checkpoint
 from .evaluation import (add_cross_traversal_arguments, choose_stride, count_test_frames,
                          cross_traversal_config, evaluate, frames_per_test_submap, write_outputs)
 from .dataset import resolve_dataset
-from .inputs import add_input_arguments, limit_threads, resolve_world
+from .inputs import add_input_arguments, folder_of, limit_threads, resolve_world
 from .pose_voting import checkpoint_likelihood, likelihood_path
 from .precision import PRECISIONS
 from .utils import run_stage
@@ -202,8 +202,10 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     if args.no_progress:
         os.environ["MMN_PROGRESS"] = "0"
     estimators = tuple(e.strip() for e in args.estimator.split(",") if e.strip())
+    folder = folder_of(args)              # --dataset, --world, or --runs' workspace
+    dataset_dir = folder if args.dataset is not None else None
     run_demo(preset=args.world_preset, seed=args.world_seed, out=args.out, checkpoint=args.checkpoint,
-             world_dir=args.world or args.legacy_path, dataset_dir=args.dataset,
+             world_dir=None if dataset_dir is not None else folder, dataset_dir=dataset_dir,
              max_frames=None if args.all_frames else args.max_frames,
              frame_stride=1 if args.all_frames else args.frame_stride,
              estimators=estimators, k=args.k, settings=args.settings, show_progress=False if args.no_progress else None,

@@ -47,9 +47,9 @@ from .pose_voting import checkpoint_likelihood, MatchLikelihood
 from .precision import PRECISIONS, resolve_precision
 from .retrieval import (embed_test_data, embed_volumes, evaluation_submaps, frames_per_submap, plot_recall_curves,
                         recall_curve)
-from .utils import (atomic_path, json_default, progress, run_stage, temporary_environ, write_json_atomic,
+from .utils import (atomic_path, format_percent, json_default, progress, run_stage, SINGLE_THREAD_ENV, temporary_environ, write_json_atomic,
                     write_text_atomic)
-from .world import World
+from .sources import open_source
 
 
 @dataclass
@@ -149,6 +149,11 @@ class Evaluation:
             out["cross rows"] = (f"the map of another drive ({cross['map_run']}); its submap chosen by the "
                                  f"query's INS/GPS position with a {cross['position_sigma_m']:g} m (1 sigma "
                                  f"per axis) horizontal error; the same priors otherwise")
+            refs = {r.frame.get("reference") for r in self.records if r.protocol.startswith("cross_")}
+            out["cross reference pose"] = "; ".join(sorted(
+                {"truth": "the query's true pose in the map submap's true frame (the synthetic world's truth)",
+                 "ins": "the query's INS pose in the map submap's INS frame (no ground truth: the two "
+                        "drives' INS errors are part of the error)"}.get(x, str(x)) for x in refs if x))
         return out
 
     def records_json(self) -> list[dict]:
@@ -360,8 +365,7 @@ def _frame_pool(workers: int):
     import concurrent.futures as cf
     import multiprocessing as mp
 
-    env = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "MMN_THREADS": "1"}
-    with temporary_environ(env), cf.ProcessPoolExecutor(
+    with temporary_environ(SINGLE_THREAD_ENV), cf.ProcessPoolExecutor(
             workers, mp_context=mp.get_context("spawn"), initializer=_frame_worker_init) as pool:
         yield pool
 
@@ -387,7 +391,7 @@ def localize_submap_frames(task: dict) -> dict:
     if task["sift_map"] is not None:
         c = task["sift_map"]
         t0 = _time.perf_counter()
-        smap = build_sift_map(World(c["world"]), c["run"], c["submap"], c["points3d"], c["image_size"],
+        smap = build_sift_map(open_source(c["world"]), c["run"], c["submap"], c["points3d"], c["image_size"],
                               c["points3d_true"], config=c["config"])
         sift_s = _time.perf_counter() - t0
     out, pnp_s, cross_s = [], 0.0, 0.0
@@ -569,16 +573,14 @@ def main(argv=None, prog: str | None = None) -> int:
     if args.paper_exact:
         pe = results["paper_exact"]
         print(f"\n{PAPER_EXACT}\n  {pe['successes']} of {pe['evaluated']} evaluated images "
-              f"({_pct(pe['success_rate_evaluated'])}; {_pct(pe['success_rate'])} of all {pe['frames']}), mean "
+              f"({format_percent(pe['success_rate_evaluated'])}; {format_percent(pe['success_rate'])} of all {pe['frames']}), mean "
               f"error over the successes {_num(pe['mean_t_m_success'], ' m')} / "
               f"{_num(pe['mean_r_euler_deg_success'], ' deg')}; under the same gate: "
-              + ", ".join(f"{p} {_pct(v)}" for p, v in pe["beside"].items()))
+              + ", ".join(f"{p} {format_percent(v)}" for p, v in pe["beside"].items()))
     print(f"\nwrote {out / 'results.json'}")
     return 0
 
 
-def _pct(x) -> str:
-    return "n/a" if x is None else f"{100 * x:.1f} %"
 
 
 def _num(x, unit: str) -> str:

@@ -1,6 +1,6 @@
-"""Where a stage's inputs come from: the one command-line convention for naming a world or a
-dataset (:func:`add_input_arguments`), a world from a folder or a preset and seed, and the kit's
-thread budget. Every stage's ``main``, the demo and the notebooks resolve their world here, once;
+"""Where a stage's inputs come from: the one command-line convention for naming a world, Oxford
+RobotCar runs or a dataset (:func:`add_input_arguments`), a run source (:mod:`mmn.sources`) from a
+folder, from RobotCar runs or from a preset and seed, and the kit's thread budget. Every stage's ``main``, the demo and the notebooks resolve their world here, once;
 datasets are resolved by :func:`mmn.dataset.resolve_dataset` (the same options, a layer up),
 checkpoints by :func:`mmn.checkpoint.resolve_checkpoint`.
 
@@ -15,27 +15,26 @@ import argparse
 from pathlib import Path
 
 from . import configs, world as W
-from .errors import ConfigError, MissingFileError
+from .errors import ConfigError
+from .sources import RobotCarRuns, open_source
 
 #: The kit's CPU budget: the machines it is made for have two cores.
 MAX_THREADS = 2
 
 
-def resolve_world(path=None, preset: str | None = None, seed: int = 0) -> W.World:
-    """A :class:`mmn.world.World` from a world folder, or from a preset and seed (generated in
-    ``mmn.utils.data_root()`` if missing).
+def resolve_world(path=None, preset: str | None = None, seed: int = 0):
+    """A run source (:mod:`mmn.sources`): a world or RobotCar workspace folder, or a preset and
+    seed (the world generated in ``mmn.utils.data_root()`` if missing).
 
     Raises:
-        MissingFileError: ``path`` is not a world folder.
+        MissingFileError: ``path`` is neither a world nor a RobotCar workspace.
         ConfigError: neither a folder nor a preset.
     """
     if path is not None:
-        p = Path(path)
-        if not (p / "world.json").exists():
-            raise MissingFileError("not a world folder (no world.json)", p)
-        return W.World(p)
+        return open_source(path)
     if preset is None:
-        raise ConfigError("give a world folder (--world), or --world-preset (and --world-seed)")
+        raise ConfigError("give a world folder (--world), RobotCar runs (--runs), or --world-preset "
+                          "(and --world-seed)")
     return W.ensure_world(preset, seed=seed)
 
 
@@ -45,7 +44,9 @@ def add_input_arguments(parser, *, dataset: bool = True, checkpoint: bool = True
 
     A stage names its inputs with flags that say what they are: ``--dataset DIR`` (a built dataset),
     ``--world DIR`` (a world folder; a dataset stage builds its dataset if missing), or
-    ``--world-preset NAME --world-seed N`` (the world generated under the data root if missing), and
+    ``--world-preset NAME --world-seed N`` (the world generated under the data root if missing), or
+    ``--runs DIR [DIR ...]`` (Oxford RobotCar run folders or folders of runs, with ``--sdk DIR``,
+    ``--test-run NAME`` and ``--work DIR``: :meth:`mmn.sources.RobotCarRuns.create`), and
     ``--checkpoint FILE``. ``--seed`` is always the seed of the stage's own random steps, never the
     world's. Read the parsed arguments back with :func:`dataset_from_args` / :func:`world_from_args`.
 
@@ -66,6 +67,15 @@ def add_input_arguments(parser, *, dataset: bool = True, checkpoint: bool = True
                    help="a world preset instead of a folder, generated under the data root if missing"
                         + (f" (default {default_world_preset})" if default_world_preset else ""))
     g.add_argument("--world-seed", type=int, default=0, help="the world's seed (with --world-preset)")
+    g.add_argument("--runs", type=Path, nargs="+", default=None, metavar="DIR",
+                   help="Oxford RobotCar run folders, or folders of runs (no ground truth needed)")
+    g.add_argument("--sdk", type=Path, default=None,
+                   help="with --runs: the RobotCar SDK folder holding models/ and extrinsics/ (default "
+                        "$MMN_ROBOTCAR_SDK, else beside the runs)")
+    g.add_argument("--test-run", default=None,
+                   help="with --runs: the held-out traversal (default the paper's, 2014-06-26)")
+    g.add_argument("--work", type=Path, default=None,
+                   help="with --runs: where maps and datasets go (default: the folder of runs)")
     if checkpoint:
         g.add_argument("--checkpoint", default=None, help="MatchNet checkpoint (default: the shipped one)")
     # the spellings before this convention, so that recorded commands still run
@@ -76,19 +86,27 @@ def add_input_arguments(parser, *, dataset: bool = True, checkpoint: bool = True
 
 
 def folder_of(args) -> Path | None:
-    """The one input folder the options name (``--dataset``, ``--world`` or the old positional), or None.
+    """The one input folder the options name (``--dataset``, ``--world``, ``--runs``' workspace or
+    the old positional), or None. ``--runs`` makes its workspace (:meth:`RobotCarRuns.create`).
 
     Raises:
-        ConfigError: more than one folder given.
+        ConfigError: more than one input given.
     """
     given = [p for p in (getattr(args, "dataset", None), args.world, args.legacy_path) if p is not None]
-    if len(given) > 1:
-        raise ConfigError(f"give one input folder, not {len(given)} ({', '.join(map(str, given))})")
+    runs = getattr(args, "runs", None)
+    if len(given) + bool(runs) > 1:
+        names = [str(p) for p in given] + (["--runs"] if runs else [])
+        raise ConfigError(f"give one input folder (or --runs), not {len(names)} ({', '.join(names)})")
+    extra = [f"--{n.replace('_', '-')}" for n in ("sdk", "test_run", "work") if getattr(args, n, None)]
+    if extra and not runs:
+        raise ConfigError(f"{', '.join(extra)} go with --runs")
+    if runs:
+        return RobotCarRuns.create(runs, sdk=args.sdk, test_run=args.test_run, work=args.work).path
     return given[0] if given else None
 
 
-def world_from_args(args) -> W.World:
-    """The world that :func:`add_input_arguments`' options name (see :func:`resolve_world`)."""
+def world_from_args(args):
+    """The run source that :func:`add_input_arguments`' options name (see :func:`resolve_world`)."""
     return resolve_world(folder_of(args), args.world_preset, args.world_seed)
 
 

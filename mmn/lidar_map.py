@@ -38,6 +38,7 @@ from .geometry import invert_se3
 from .inputs import add_input_arguments, folder_of, world_from_args
 from .pointcloud import read_cloud, write_cloud
 from .robotcar import InsTable, read_ins, RobotCarRun
+from .sources import open_source
 from .utils import import_open3d, progress, read_json, rng, run_stage, write_json_atomic
 
 
@@ -134,7 +135,11 @@ class LidarMap:
         return (self.path / self.index["run_path"]).resolve()
 
     def robotcar_run(self) -> RobotCarRun:
-        return RobotCarRun(self.run_path)
+        """The run, with the SDK folders it was built with (else looked up as RobotCarRun does)."""
+        sdk = {k: (self.path / self.index[k]).resolve() for k in ("models_path", "extrinsics_path")
+               if self.index.get(k)}
+        return RobotCarRun(self.run_path, models_dir=sdk.get("models_path"),
+                           extrinsics_dir=sdk.get("extrinsics_path"))
 
     def load_submap(self, i: int, ground: bool = True) -> Submap:
         entry = self.submaps[i]
@@ -195,6 +200,15 @@ def _truth_files(run_dir: Path) -> dict | None:
     if not (gt / "ins_true.csv").exists():
         return None
     return {"ins_true": gt / "ins_true.csv", "labels": gt / "lms_front_labels.npz"}
+
+
+def _present(timestamps: np.ndarray, path_of, folder: Path, what: str) -> np.ndarray:
+    """The timestamps whose files exist (a RobotCar download may lack whole chunks), with a warning."""
+    keep = np.fromiter((path_of(int(t)).exists() for t in timestamps), bool, len(timestamps))
+    if not keep.all():
+        warnings.warn(f"{folder}: {int((~keep).sum())} of {len(keep)} {what} listed in the timestamps have "
+                      "no file (chunks not downloaded?); left out", MMNWarning, stacklevel=3)
+    return timestamps[keep]
 
 
 def _load_scans(run: RobotCarRun, timestamps: np.ndarray, cfg: MapConfig, desc: str):
@@ -384,15 +398,17 @@ def remove_ground(points: np.ndarray, up: np.ndarray, cfg: MapConfig, seed_key=0
     return ground_mask_grid(points, up, cfg)
 
 
-def build_map(run_dir: str | os.PathLike, out_dir: str | os.PathLike | None = None,
+def build_map(run_dir, out_dir: str | os.PathLike | None = None,
               config: MapConfig | None = None, overwrite: bool = False) -> LidarMap:
     """Build the submaps of one run and write them to ``out_dir`` (default ``<world>/maps/<run>``).
 
-    Resumable: a finished map (``index.json`` with the same configuration) is returned as is, and
-    submap files already written are reused.
+    ``run_dir`` is a run folder or a :class:`mmn.robotcar.RobotCarRun` (with its SDK folders, as a
+    run source's ``run(name)`` gives it). Scans and images whose files are missing (a download
+    without some chunks) are left out with a warning. Resumable: a finished map (``index.json``
+    with the same configuration) is returned as is, and submap files already written are reused.
     """
     cfg = config or MapConfig()
-    run = RobotCarRun(run_dir)
+    run = run_dir if isinstance(run_dir, RobotCarRun) else RobotCarRun(run_dir)
     out = Path(out_dir) if out_dir else run.path.parent / "maps" / run.name
     cfg_dict = dataclasses.asdict(cfg)
     index_path = out / "index.json"
@@ -411,10 +427,11 @@ def build_map(run_dir: str | os.PathLike, out_dir: str | os.PathLike | None = No
     if (~inside).any():
         warnings.warn(f"{run.path}: {int((~inside).sum())} scans outside the INS time range are "
                       "skipped", MMNWarning, stacklevel=2)
-    lidar_ts = lidar_ts[inside]
+    lidar_ts = _present(lidar_ts[inside], run.scan_path, run.path / RobotCarRun.LIDAR, "scans")
     if lidar_ts.size == 0:
         raise DataFormatError("no lidar scan lies inside the INS time range", run.path)
-    cams = {c: run.timestamps(c) for c in run.cameras}
+    cams = {c: _present(run.timestamps(c), lambda t, c=c: run.image_path(c, t), run.path / c, "images")
+            for c in run.cameras}
     truth = _truth_files(run.path)
     ins_true = read_ins(truth["ins_true"]) if truth else None
     labels_all = None
@@ -476,7 +493,10 @@ def build_map(run_dir: str | os.PathLike, out_dir: str | os.PathLike | None = No
         entries.append(entry)
 
     index = {"format": INDEX_FORMAT, "run": run.name,
-             "run_path": os.path.relpath(run.path, out), "config": cfg_dict,
+             "run_path": os.path.relpath(run.path, out),
+             **{k: os.path.relpath(d, out) for k, d in (("models_path", run.models_dir),
+                                                        ("extrinsics_path", run.extrinsics_dir)) if d},
+             "config": cfg_dict,
              "submap_length_m": cfg.submap_length_m,
              "ground_removal": {"method": cfg.ground,
                                 **({"threshold_m": cfg.plane_threshold_m} if cfg.ground == "plane" else
@@ -500,11 +520,11 @@ def _labels_for(labels_all: dict, scan_ts: np.ndarray, sidx: np.ndarray, beam: n
 
 def build_world_maps(world_dir: str | os.PathLike, config: MapConfig | None = None,
                      runs: list[str] | None = None, overwrite: bool = False) -> dict[str, LidarMap]:
-    """Build the maps of every run of a synthetic world (``WORLD/maps/<run>``)."""
-    world_dir = Path(world_dir)
-    meta = read_json(world_dir / "world.json")
-    names = runs or meta["runs"]
-    return {r: build_map(world_dir / r, world_dir / "maps" / r, config, overwrite)
+    """Build the maps of every run of a run source (a world or a RobotCar workspace:
+    ``DIR/maps/<run>``)."""
+    source = open_source(world_dir)
+    names = runs or source.runs
+    return {r: build_map(source.run(r), source.path / "maps" / r, config, overwrite)
             for r in progress(names, desc="runs")}
 
 
@@ -577,21 +597,20 @@ def surface_error_report(lidar_map: LidarMap, truth) -> dict:
 
 
 # ========================================================================================== CLI
-def _runs_of(path: Path) -> list[tuple[Path, Path | None]]:
-    if (path / "world.json").exists():
-        meta = read_json(path / "world.json")
-        return [(path / r, path / "maps" / r) for r in meta["runs"]]
+def _runs_of(path: Path) -> list[tuple]:
+    """``(run, out)`` pairs: every run of a run source (out ``DIR/maps/<run>``), or one run folder
+    (out None: beside it)."""
     if (path / "gps" / "ins.csv").exists():
         return [(path, None)]
-    raise MissingFileError("neither a synthetic world (world.json) nor a RobotCar run (gps/ins.csv)",
-                           path)
+    source = open_source(path)
+    return [(source.run(r), source.path / "maps" / r) for r in source.runs]
 
 
 def main(argv=None, prog=None) -> int:
     p = argparse.ArgumentParser(prog=prog or "python -m mmn.lidar_map", description=__doc__.split("\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog="--world is a synthetic world folder (all its runs) or one RobotCar "
-                                       "run folder.")
+                                epilog="--world is a synthetic world folder or RobotCar workspace (all its "
+                                       "runs) or one RobotCar run folder; --runs names RobotCar runs.")
     add_input_arguments(p, dataset=False, checkpoint=False)
     p.add_argument("--out", type=Path, help="output folder (one run only; default <world>/maps/<run>)")
     p.add_argument("--map-preset", choices=configs.names("map"), default="default",
@@ -607,7 +626,7 @@ def main(argv=None, prog=None) -> int:
     cfg = configs.get("map", args.map_preset, **overrides)
     runs = _runs_of(folder_of(args) or world_from_args(args).path)
     if args.out and len(runs) > 1:
-        raise ConfigError("--out takes one run; a world writes to <world>/maps/<run>")
+        raise ConfigError("--out takes one run; a world or workspace writes to DIR/maps/<run>")
     t = time.perf_counter()
     for run_dir, out in progress(runs, desc="runs"):
         m = build_map(run_dir, args.out or out, cfg, overwrite=args.overwrite)

@@ -609,6 +609,27 @@ def _find_dir(start: Path, name: str) -> Path | None:
     return None
 
 
+class RunSet:
+    """Traversals in the RobotCar layout listed in a JSON record (``meta``: ``runs`` in time order,
+    ``test_run`` the held-out one): the base of :class:`mmn.world.World` and
+    :class:`mmn.sources.RobotCarRuns`."""
+
+    meta: dict
+
+    @property
+    def runs(self) -> list[str]:
+        return list(self.meta["runs"])
+
+    @property
+    def test_run(self) -> str:
+        return self.meta["test_run"]
+
+    @property
+    def train_runs(self) -> list[str]:
+        """The traversals that are not held out (the paper's mapping and training traversals)."""
+        return [r for r in self.runs if r != self.test_run]
+
+
 class RobotCarRun:
     """One traversal folder in the RobotCar layout (real or synthetic).
 

@@ -45,6 +45,17 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
             tmp.unlink()
 
 
+#: The environment of a worker process that computes on one core (set it around the pool's start:
+#: spawned processes read it when their libraries load).
+SINGLE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+                     "MMN_THREADS": "1"}
+
+
+def format_percent(x, missing: str = "n/a") -> str:
+    """``0.377`` -> ``"37.7 %"``; None -> ``missing``."""
+    return missing if x is None else f"{100 * x:.1f} %"
+
+
 @contextlib.contextmanager
 def temporary_environ(updates: dict | None) -> Iterator[None]:
     """Set environment variables for the duration of a block (child processes inherit them), then

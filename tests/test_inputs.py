@@ -22,7 +22,7 @@ def test_resolve_world_and_dataset_from_folders(tmp_path_factory, tmp_path):
     assert inputs.resolve_world(info.world_path).path == info.world_path
     with pytest.raises(MissingFileError, match="neither a dataset"):
         D.resolve_dataset(tmp_path)
-    with pytest.raises(MissingFileError, match="not a world folder"):
+    with pytest.raises(MissingFileError, match="neither a generated world .* nor a RobotCar workspace"):
         inputs.resolve_world(tmp_path)
     with pytest.raises(ConfigError):
         D.resolve_dataset()

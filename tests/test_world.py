@@ -21,7 +21,7 @@ from mmn.cli import main as mmn_cli
 from mmn.errors import ConfigError, DataFormatError, MissingFileError
 from mmn.geometry import invert_se3, transform_points
 from mmn.world_comparison import compare_worlds
-from mmn.robotcar import (RobotCarRun, demosaic, read_ins, read_lms_scan, read_raw_image,
+from mmn.robotcar import (BAYER_PATTERNS, RobotCarRun, demosaic, read_ins, read_lms_scan, read_raw_image,
                           read_timestamps)
 
 SHORT = dict(preset="tiny", seed=3, runs=2, drive_route_length_m=60.0, camera_size=64,
@@ -366,6 +366,57 @@ def test_distortion_lut_is_inverted_by_the_renderer():
     assert m.lut.min() >= -0.5 and m.lut.max() <= 127.5
     full = W.camera_model("mono_right", W.CameraConfig(size=1024))
     assert (full.fx, full.cx, full.cy) == (400.0, 502.503754, 490.259033)
+
+
+def test_fisheye_lens_is_undistorted_by_its_lut(short_world):
+    """An equidistant (~180 deg) lens: its LUT lies far from the identity, as the real RobotCar
+    mono cameras' does, and undistorting its raw image with that LUT (what the pipeline does)
+    gives the image a pinhole camera at the same pose renders, aligned to the pixel."""
+    import dataclasses
+
+    w = short_world
+    cfg = w.world_config
+    plan = W.plan_run(W._build_city(cfg, w.seed), cfg, W.plan_conditions(cfg, w.seed)[0], w.seed, 0)
+    gt = w.truth(plan.name)
+    scene, rc = gt.scene_mesh(), gt.raycasting_scene()
+    cam = "mono_left"
+    ts = plan.camera_timestamps[cam][len(plan.camera_timestamps[cam]) // 2]
+    T_lc = plan.trajectory.poses(plan.seconds([ts]))[0] @ W._rig_local()[1][cam]
+    light = W.Lighting.from_conditions(plan.conditions)
+    n = 128
+    images = {}
+    for lens in ("equidistant", "radial"):
+        c = dataclasses.replace(cfg.camera, size=n, lens=lens, distortion_k1=0.0, distortion_k2=0.0,
+                                ambient_occlusion=False, reflections=False)
+        optics = W._CameraOptics(cam, c)
+        raw, cls_map, _, _ = W.render_image(scene, rc, optics, T_lc, light, seed=7)
+        rgb = demosaic(raw, BAYER_PATTERNS[cam])
+        images[lens] = (rgb, optics.model.undistort(rgb).astype(np.float64).mean(2), cls_map, optics.model)
+    rgb, fisheye, cls_f, model = images["equidistant"]
+    _, pinhole, cls_p, _ = images["radial"]
+    c, r = np.meshgrid(np.arange(float(n)), np.arange(float(n)))
+    shift = np.hypot(model.lut[0] - c.ravel(), model.lut[1] - r.ravel())
+    assert shift.max() > 0.2 * n                             # far from the identity (the radial: < 6 %)
+    assert rgb[:2, :2].mean() < 0.25 * rgb[n // 2 - 4:n // 2 + 4, n // 2 - 4:n // 2 + 4].mean()  # outside 180 deg
+    np.testing.assert_array_equal(cls_f, cls_p)              # ground truth in the undistorted grid either way
+
+    def ncc(window, dx, dy):
+        a = fisheye[window] - fisheye[window].mean()
+        p = np.roll(pinhole, (dy, dx), (0, 1))[window]
+        p = p - p.mean()
+        return float((a * p).sum() / np.sqrt((a * a).sum() * (p * p).sum()))
+
+    # aligned to the pixel in the textured tiles but a magnified corner or two (a lens model 5 %
+    # off in the ray angle leaves most tiles 1-2 px off)
+    step, aligned = n // 4, []
+    for y0 in range(0, n, step):
+        for x0 in range(0, n, step):
+            window = (slice(y0 + 2, y0 + step - 2), slice(x0 + 2, x0 + step - 2))
+            if pinhole[window].std() < 8:
+                continue
+            scores = {(dx, dy): ncc(window, dx, dy) for dx in range(-2, 3) for dy in range(-2, 3)}
+            aligned.append(max(scores, key=scores.get))
+    assert len(aligned) >= 8 and sum(a == (0, 0) for a in aligned) >= 0.75 * len(aligned), aligned
 
 
 def test_rig_geometry():

@@ -22,8 +22,9 @@ from .. import classes, configs, mining
 from ..errors import ConfigError, DataFormatError, MissingFileError, MMNWarning
 from ..inputs import folder_of
 from ..lidar_map import build_map, load_map
-from ..utils import progress, read_json, temporary_environ, write_json_atomic, write_text_atomic
-from ..world import ensure_world, World
+from ..utils import format_percent, progress, read_json, SINGLE_THREAD_ENV, temporary_environ, write_json_atomic, write_text_atomic
+from ..sources import open_source, RUNS_FILE
+from ..world import ensure_world
 from .reader import _load_npy, _save_npy, DatasetInfo, FORMAT, SCHEMA, TEST_FILES, UNIT_FILES
 
 
@@ -121,9 +122,8 @@ _WORKER: dict = {}
 def _mine_task(task: dict) -> dict:
     key = (task["world"], task["run"])
     if key not in _WORKER:
-        world = World(task["world"]) if task["has_world"] else None
         lmap = load_map(Path(task["maps"]) / task["run"])
-        truth = world.truth(task["run"]) if world is not None else None
+        truth = open_source(task["world"]).truth(task["run"]) if task["has_truth"] else None
         _WORKER.clear()                               # one run at a time: tasks come sorted by run
         _WORKER[key] = (lmap, truth)
     lmap, truth = _WORKER[key]
@@ -132,7 +132,7 @@ def _mine_task(task: dict) -> dict:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", MMNWarning)
         result = mining.mine_submap(lmap, task["submap"], cfg, truth=truth, test=task["test"],
-                                    show_progress=False)
+                                    cameras=task["cameras"], show_progress=False)
     stats = write_unit(Path(task["unit"]), result, task["digest"], task["split"])
     return {"stats": stats, "seconds": time.perf_counter() - t,
             "warnings": [str(w.message) for w in caught if issubclass(w.category, MMNWarning)]}
@@ -171,7 +171,9 @@ def build_dataset(world_dir: str | os.PathLike, out: str | os.PathLike | None = 
                   conf: str = "paper", workers: int = 2, overwrite: bool = False,
                   config: mining.MiningConfig | None = None, show_progress: bool | None = None,
                   held_out_only: bool = False, **overrides) -> BuildReport:
-    """Mine every submap of a synthetic world and write the dataset (resumable; see :mod:`mmn.dataset`).
+    """Mine every submap of a run source (a synthetic world or a RobotCar workspace,
+    :mod:`mmn.sources`) and write the dataset (resumable; see :mod:`mmn.dataset`). Without ground
+    truth (RobotCar runs) the precision against the truth is "not available".
 
     ``conf`` names a mining configuration (``mmn.configs.names("mining")``); ``overrides`` change its fields
     (``occlusion=False`` ...); ``config`` replaces both. ``held_out_only`` mines only the submaps of
@@ -182,7 +184,7 @@ def build_dataset(world_dir: str | os.PathLike, out: str | os.PathLike | None = 
     """
 
     t_start = time.perf_counter()
-    world = World(world_dir)
+    world = open_source(world_dir)
     cfg = config or configs.get("mining", conf, **overrides)
     out = Path(out) if out is not None else default_output(world.path, conf, overrides.get("occlusion"),
                                                            overrides.get("suppression_3d_m", "default"))
@@ -212,7 +214,7 @@ def build_dataset(world_dir: str | os.PathLike, out: str | os.PathLike | None = 
     with temporary_environ({"MMN_PROGRESS": "0"} if show_progress is False else None):
         for run in world.runs:
             if not (maps_dir / run / "index.json").exists():
-                build_map(world.path / run, maps_dir / run)
+                build_map(world.run(run), maps_dir / run)
     t_maps = time.perf_counter() - t_maps
     lmaps = {run: load_map(maps_dir / run) for run in world.runs}
     splits = assign_splits({r: len(m) for r, m in lmaps.items()}, world.test_run)
@@ -228,7 +230,8 @@ def build_dataset(world_dir: str | os.PathLike, out: str | os.PathLike | None = 
                 continue
             if held_out_only and run != world.test_run:
                 continue
-            tasks.append({"world": str(world.path), "has_world": True, "maps": str(maps_dir), "run": run,
+            tasks.append({"world": str(world.path), "has_truth": world.has_truth, "maps": str(maps_dir),
+                          "run": run, "cameras": world.cameras,
                           "submap": k, "config": cfg.to_dict(), "digest": digest, "split": split,
                           "test": split == "test", "unit": str(unit)})
     reused = len(done)
@@ -253,8 +256,7 @@ def build_dataset(world_dir: str | os.PathLike, out: str | os.PathLike | None = 
     elif tasks:
         import multiprocessing as mp
 
-        env = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-        with temporary_environ(env), \
+        with temporary_environ(SINGLE_THREAD_ENV), \
                 cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
             futures = [pool.submit(_mine_task, t) for t in tasks]
             for fut in cf.as_completed(futures):
@@ -278,7 +280,7 @@ def build_dataset(world_dir: str | os.PathLike, out: str | os.PathLike | None = 
 
 
 def _write_index(out: Path, world, cfg: mining.MiningConfig, splits: dict, done: dict) -> dict:
-    cameras = list(world.meta.get("cameras", ["mono_left", "mono_right"]))
+    cameras = world.cameras
     entries: dict[str, list] = {"train": [], "val": [], "test": []}
     missing = [key for key in splits if key not in done]      # a held-out-only (partial) build
     for run in world.runs:
@@ -297,7 +299,8 @@ def _write_index(out: Path, world, cfg: mining.MiningConfig, splits: dict, done:
     counts["test"]["gt_pairs"] = sum(e.get("test", {}).get("gt_pairs", 0) for e in entries["test"])
     meta = {"format": FORMAT, "conf": cfg.name, "config": cfg.to_dict(), "config_digest": cfg.digest(),
             "world": {"path": os.path.relpath(world.path, out), "preset": world.preset, "seed": world.seed,
-                      "runs": world.runs, "test_run": world.test_run,
+                      "kind": "synthetic" if world.has_truth else "robotcar",
+                      "has_truth": world.has_truth, "runs": world.runs, "test_run": world.test_run,
                       "conditions": {t["name"]: t.get("conditions")
                                      for t in world.meta.get("traversals", [])}},
             "cameras": cameras, "patch_size": cfg.patch_size, "volume_points": cfg.volume_points,
@@ -389,7 +392,7 @@ def _report(out: Path, world, cfg, splits: dict, done: dict, meta: dict) -> dict
             "rejections": _sum_counts(all_stats), "per_run": runs, "per_class": per_class,
             "precision": _sum_precision(all_stats),
             "precision_per_split": {s: _sum_precision(sts) for s, sts in by_split.items()},
-            "test_data": test, "skipped_submaps": skipped}
+            "test_data": test, "skipped_submaps": skipped, "has_truth": world.has_truth}
 
 
 def format_report(report: dict) -> str:
@@ -404,9 +407,13 @@ def format_report(report: dict) -> str:
     if report.get("partial"):
         lines.append(f"  partial: held-out traversal only ({report['partial']['missing_submaps']} submaps "
                      f"not mined; build again without --held-out-only to finish it)")
+    truth = report.get("has_truth", True)
+    na = "not available (no ground truth: RobotCar runs)"
+    pct = (lambda x: format_percent(x, "-")) if truth else (lambda x: "n/a")
     lines.append("")
     lines.append(f"  precision vs truth with the occlusion test ('occl. on') and without ('occl. off'); "
-                 f"the data is mined {'with' if report['occlusion_test'] else 'without'} it")
+                 f"the data is mined {'with' if report['occlusion_test'] else 'without'} it"
+                 if truth else f"  precision vs truth: {na}")
     lines.append(f"  {'run':<22}{'submaps':>8}{'train':>8}{'val':>7}{'test':>7}{'volumes':>9}"
                  f"{'occl. on':>10}{'occl. off':>11}")
     for run, r in report["per_run"].items():
@@ -414,11 +421,14 @@ def format_report(report: dict) -> str:
         on = p.get("occlusion_on", {}).get("precision")
         off = p.get("occlusion_off", {}).get("precision")
         lines.append(f"  {run:<22}{r['submaps']:>8}{r['pairs']['train']:>8}{r['pairs']['val']:>7}"
-                     f"{r['pairs']['test']:>7}{r['volumes']:>9}{_pct(on):>10}{_pct(off):>11}")
+                     f"{r['pairs']['test']:>7}{r['volumes']:>9}{pct(on):>10}{pct(off):>11}")
     lines.append("")
-    lines.append(f"  {'class':<16}{'train':>8}{'val':>7}{'test':>7}")
-    for name, d in sorted(report["per_class"].items(), key=lambda kv: -sum(kv[1].values())):
-        lines.append(f"  {name:<16}{d['train']:>8}{d['val']:>7}{d['test']:>7}")
+    if truth:
+        lines.append(f"  {'class':<16}{'train':>8}{'val':>7}{'test':>7}")
+        for name, d in sorted(report["per_class"].items(), key=lambda kv: -sum(kv[1].values())):
+            lines.append(f"  {name:<16}{d['train']:>8}{d['val']:>7}{d['test']:>7}")
+    else:
+        lines.append(f"  pairs per semantic class: {na}")
     lines.append("")
     lines.append("  candidates and rejections by rule")
     for k, v in report["rejections"].items():
@@ -432,15 +442,15 @@ def format_report(report: dict) -> str:
             if variant in p:
                 d = p[variant]
                 edge = d.get("visible_within_4px", 0) - d["correct"]
-                lines.append(f"    {variant:<16} {_pct(d['precision']):>8} of {d['pairs']:,} "
+                lines.append(f"    {variant:<16} {pct(d['precision']):>8} of {d['pairs']:,} "
                              f"(occluded in truth {d['occluded_in_truth']:,}, visible but > 3 px "
                              f"{d['visible_but_over_3px']:,}, {edge:,} of them within 4 px)")
     t = report.get("test_data")
     if t and t.get("queries"):
         lines.append("")
         lines.append(f"  test data: {t['queries']:,} query images, {t['query_keypoints']:,} SIFT keypoints, "
-                     f"{t['volumes']:,} ISS volumes, {t['gt_pairs']:,} ground-truth pairs "
-                     f"(correct vs truth {_pct(t['gt_precision'])})")
+                     f"{t['volumes']:,} ISS volumes, {t['gt_pairs']:,} ground-truth pairs from the INS "
+                     f"(correct vs truth {pct(t['gt_precision']) if truth else na})")
     if report.get("skipped_submaps"):
         lines.append(f"  skipped submaps: {len(report['skipped_submaps'])} "
                      f"({', '.join(s['run'] + '/' + str(s['submap']) for s in report['skipped_submaps'])})")
@@ -451,8 +461,6 @@ def format_report(report: dict) -> str:
     return "\n".join(lines)
 
 
-def _pct(x) -> str:
-    return "-" if x is None else f"{100 * x:.1f} %"
 
 
 def ensure_dataset(world, conf: str = "paper", out=None, workers: int = 2, held_out_only: bool = False,
@@ -495,9 +503,10 @@ def resolve_dataset(path=None, preset: str | None = None, seed: int = 0, *,
         p = Path(path)
         if (p / "dataset.json").exists():
             return DatasetInfo(p)
-        if (p / "world.json").exists():
-            return ensure_dataset(World(p), held_out_only=held_out_only)
-        raise MissingFileError("neither a dataset (dataset.json) nor a world (world.json) folder", p)
+        if (p / "world.json").exists() or (p / RUNS_FILE).exists():
+            return ensure_dataset(open_source(p), held_out_only=held_out_only)
+        raise MissingFileError(f"neither a dataset (dataset.json), a world (world.json) nor a RobotCar "
+                               f"workspace ({RUNS_FILE}) folder", p)
     if preset is None:
         raise ConfigError("give a dataset or world folder (--dataset, --world), or --world-preset (and --world-seed)")
     return ensure_dataset(ensure_world(preset, seed=seed), held_out_only=held_out_only)

@@ -11,8 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import mining
-from ..robotcar import RobotCarRun
-from ..utils import read_json
+from ..sources import open_source
 from .reader import _load_npy, _save_npy, DatasetInfo, resample_volume
 
 
@@ -55,7 +54,7 @@ class TestQuery:
     _cache: Path | None = None
 
     def image(self) -> np.ndarray:
-        return RobotCarRun(self._world_path / self.run).image(self.camera, self.timestamp)
+        return open_source(self._world_path).run(self.run).image(self.camera, self.timestamp)
 
     def patches(self) -> np.ndarray:
         """uint8 (P, 3, 128, 128): the patch of every keypoint (cropped now, or read from the cache)."""
@@ -77,6 +76,7 @@ def load_test_queries(root, num_points: int = 1024, seed: int = 0, cache_patches
     info = DatasetInfo(root)
     cameras = info.cameras
     world = info.world_path
+    source = open_source(world)
 
     for e in info.units("test"):
         if submaps is not None and (e["run"], e["submap"]) not in submaps:
@@ -89,7 +89,7 @@ def load_test_queries(root, num_points: int = 1024, seed: int = 0, cache_patches
         kps = _load_npy(d / "keypoints.npy")
         stored = _load_npy(d / "volumes.npy", mmap=True)
         gt = _load_npy(d / "gt_pairs.npy")
-        run = RobotCarRun(world / e["run"])
+        run = source.run(e["run"])
         runs = info.meta["world"]["runs"]
         sizes = {}
         vols = np.zeros((len(kps), num_points, 3), np.float32)
@@ -103,7 +103,7 @@ def load_test_queries(root, num_points: int = 1024, seed: int = 0, cache_patches
             k = qkp[a:a + n]
             g = gt[(gt["keypoint"] >= a) & (gt["keypoint"] < a + n)]
             if cam not in sizes:
-                sizes[cam] = _image_size(info, run, cam)
+                sizes[cam] = _image_size(source, run, cam)
             h, w = sizes[cam]
             cache = (info.root / "cache" / e["run"] / f"{e['submap']:03d}"
                      / f"{cam}_{int(q['timestamp'])}.npy") if cache_patches else None
@@ -120,9 +120,8 @@ def load_test_queries(root, num_points: int = 1024, seed: int = 0, cache_patches
                 _patch_size=int(info.meta["patch_size"]), _cache=cache)
 
 
-def _image_size(info: DatasetInfo, run, cam: str) -> tuple[int, int]:
-    meta_path = info.world_path / "world.json"
-    size = read_json(meta_path).get("image_size") if meta_path.exists() else None
+def _image_size(source, run, cam: str) -> tuple[int, int]:
+    size = source.meta.get("image_size")
     if size:
         return int(size[0]), int(size[1])
     return tuple(run.image(cam, run.timestamps(cam)[0]).shape[:2])

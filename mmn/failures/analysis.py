@@ -50,7 +50,7 @@ from ..localize import (build_correspondences, DEFAULT_SETTINGS, estimate_pose, 
                         pose_errors, summarize)
 from ..retrieval import embed_test_data, top_k
 from ..utils import derive_seed, progress
-from ..world import World
+from ..sources import open_source
 from .rules import (CauseRules, CAUSES, DEFAULT_ESTIMATOR, DEFAULT_FRAME_STRIDE, DEFAULT_K, FLAGS,
                     group_index, GROUP_NAMES, min_inlier_ratio)
 from .tables import format_cause_table, format_class_table
@@ -625,10 +625,13 @@ def analyze(dataset, checkpoint=None, *, model=None, descriptors: Iterable | Non
 
     world = None
     try:
-        world = World(info.world_path)
+        world = open_source(info.world_path)
     except MissingFileError:
-        warnings.warn(f"{info.world_path}: no synthetic world behind this dataset; the analysis "
-                      "has no ground truth (classes, visibility)", MMNWarning, stacklevel=2)
+        warnings.warn(f"{info.world_path}: no run source behind this dataset; the analysis "
+                      "has no ground truth (classes, visibility) and no images", MMNWarning, stacklevel=2)
+    if world is not None and not world.has_truth:
+        warnings.warn(f"{info.world_path}: RobotCar runs have no ground truth; the analysis has no "
+                      "classes or visibility (not available)", MMNWarning, stacklevel=2)
     truths: dict[str, Any] = {}
     cfg = info.config
     jobs = [(sd, q, pd) for sd in submaps for q, pd in zip(sd.queries, sd.patch_desc)]
@@ -639,7 +642,8 @@ def analyze(dataset, checkpoint=None, *, model=None, descriptors: Iterable | Non
         truth = None
         if world is not None:
             if q.run not in truths:
-                truths[q.run] = world.truth(q.run) if (world.path / "ground_truth" / q.run).is_dir() else None
+                truths[q.run] = world.truth(q.run) if world.has_truth and \
+                    (world.path / "ground_truth" / q.run).is_dir() else None
             truth = truths[q.run]
         fi = frame_inputs(q, truth, cfg)
         inputs[i] = fi

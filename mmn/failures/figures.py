@@ -8,14 +8,12 @@ from __future__ import annotations
 
 import math
 import warnings
-from pathlib import Path
 
 import numpy as np
 
 from .. import classes
 from ..errors import MMNWarning
-from ..robotcar import RobotCarRun
-from ..world import World
+from ..sources import open_source
 from .rules import GROUP_COLORS
 from .tables import _fmt
 from .analysis import class_metrics, FailureAnalysis
@@ -214,7 +212,7 @@ def plot_query(result: FailureAnalysis, index: int, fig=None, max_map_points: in
     image = None
     if result.world_path is not None:
         try:
-            image = RobotCarRun(Path(result.world_path) / f.run).image(f.camera, f.timestamp)
+            image = open_source(result.world_path).run(f.run).image(f.camera, f.timestamp)
         except Exception as e:  # noqa: BLE001 - a figure must not fail for a missing image
             warnings.warn(f"{f.image_id}: cannot read the image ({e})", MMNWarning, stacklevel=2)
     if image is not None:
@@ -258,7 +256,8 @@ def plot_query(result: FailureAnalysis, index: int, fig=None, max_map_points: in
     cmap = None
     if result.world_path is not None:
         try:
-            cmap = World(result.world_path).truth(f.run).image_class(f.camera, f.timestamp)
+            truth = open_source(result.world_path).truth(f.run)
+            cmap = None if truth is None else truth.image_class(f.camera, f.timestamp)
         except Exception:  # noqa: BLE001
             cmap = None
     if cmap is not None:

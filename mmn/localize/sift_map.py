@@ -162,8 +162,8 @@ def build_sift_map(world, run: str, submap: int, points3d: np.ndarray, image_siz
     for mrun in runs:
         rc = world.run(mrun)
         truth = world.truth(mrun) if truth_ok else None
-        ins = truth.ins_true if truth_ok else rc.ins
-        for cam in rc.cameras:
+        ins = truth.ins_true if truth is not None else rc.ins
+        for cam in [c for c in world.cameras if c in rc.cameras]:
             ts = rc.timestamps(cam)
             t0, t1 = ins.time_range
             ts = ts[(ts >= t0) & (ts <= t1)]

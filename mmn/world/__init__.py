@@ -19,8 +19,8 @@ What one traversal simulates
   noise, random and material-dependent dropouts (dropped beams are omitted from the ``.bin``), a
   reflectance value; the class of every return goes to ``lms_front_labels.npz``.
 * **Cameras** -- mono_left and mono_right with the RobotCar intrinsics (scaled with the resolution),
-  a mild radial distortion written as the RobotCar LUT and rendered exactly (rays through the
-  distorted pixels), ray-cast shading: Lambert sun with cast shadows, sky and ground ambient with a
+  a mild radial distortion (or, with ``lens="equidistant"``, a ~180 deg fisheye like the real
+  cameras') written as the RobotCar LUT and rendered exactly (rays through the distorted pixels), ray-cast shading: Lambert sun with cast shadows, sky and ground ambient with a
   short-range occlusion term, gloss with ray-traced reflections on glass and car paint, a sky coloured
   by ray direction only (never by position), auto-exposure, white balance, vignetting, optical blur,
   shot and read noise in the raw Bayer domain, a tone curve and 8-bit rggb PNGs. Per image a class and
@@ -87,6 +87,7 @@ from .lidar import beam_angles, LIDAR_RANGE_STEP_M, SCAN_XY_DECIMALS, simulate_s
 from .lighting import Lighting, sky_radiance
 from .raycast import _cast, _RAYS_CAST, STAGE_CPU_S
 from .reader import GenerationReport, GroundTruth, load_scene, World
+from .real_like import export_real_like
 from .render import render_image
 from .trajectory import ins_error, plan_trajectory, Trajectory, wrap_angle
 from .workers import _rig_local
@@ -94,7 +95,7 @@ from .workers import _rig_local
 # everything code outside the package uses as mmn.world.X (private names: the tests, benchmarks)
 __all__ = ["beam_angles", "_build_city", "camera_model", "CameraConfig", "_CameraOptics", "CAMERAS",
            "_cast", "CONDITION_LIBRARY", "Conditions", "crop_scene", "derive_seed", "DriveConfig",
-           "ensure_world", "FORMAT", "generate_world", "GenerationReport", "GroundTruth", "ins_error",
+           "ensure_world", "export_real_like", "FORMAT", "generate_world", "GenerationReport", "GroundTruth", "ins_error",
            "InsErrorConfig", "LIDAR", "LIDAR_RANGE_STEP_M", "LidarConfig", "Lighting", "load_scene",
            "main", "ORIGIN_NED", "OXFORD_LAT_LON", "plan_conditions", "plan_run", "plan_trajectory",
            "preset", "_RAYS_CAST", "render_image", "_rig_local", "RunPlan", "SCAN_XY_DECIMALS",

@@ -26,7 +26,15 @@ def camera_model(name: str, cfg: CameraConfig) -> CameraModel:
 
 
 def _distortion_factor(r2: np.ndarray, cfg: CameraConfig) -> np.ndarray:
+    """Distorted over undistorted radius (normalised) at the undistorted squared radius ``r2``."""
+    if cfg.lens == "equidistant":            # r_d = theta = atan(r_u)
+        r = np.sqrt(r2)
+        return np.where(r > 0, np.arctan(r) / np.where(r > 0, r, 1.0), 1.0)
     return 1.0 + cfg.distortion_k1 * r2 + cfg.distortion_k2 * r2 * r2
+
+
+#: The equidistant lens' half field: raw pixels farther off axis lie outside its image circle.
+FISHEYE_HALF_FIELD_RAD = np.pi / 2
 
 
 def _undistort_normalised(xd: np.ndarray, yd: np.ndarray, cfg: CameraConfig):
@@ -54,7 +62,7 @@ class _CameraOptics:
     presets' distortion). The raw (distorted) image is resampled from the canvas at the exact
     undistorted position of every raw pixel centre (the inverse of the LUT), and the ground-truth
     class and depth maps are the same cast at the undistorted pixel centres: exact, with no second
-    cast.
+    cast. An equidistant (fisheye) lens casts through the raw pixel centres instead (``_fisheye``).
     """
 
     def __init__(self, name: str, cfg: CameraConfig):
@@ -63,6 +71,13 @@ class _CameraOptics:
         n = cfg.size
         m = self.model
         c, r = np.meshgrid(np.arange(n, dtype=np.float64), np.arange(n, dtype=np.float64))
+        rr = (np.hypot((c - m.cx) / m.fx, (r - m.cy) / m.fy)).astype(np.float32)
+        self.vignette = (1.0 / (1.0 + 0.12 * rr ** 2) ** 2).astype(np.float32)
+        xg, yg = (c.ravel() - m.cx) / m.fx, (r.ravel() - m.cy) / m.fy
+        self.gt_rays = _unit(np.stack([np.ones_like(xg), xg, yg], axis=1)).astype(np.float32)
+        if cfg.lens == "equidistant":
+            self._fisheye(c, r)
+            return
         # where each raw pixel centre lies in the undistorted grid
         xu, yu = _undistort_normalised((c.ravel() - m.cx) / m.fx, (r.ravel() - m.cy) / m.fy, cfg)
         U, V = xu * m.fx + m.cx, yu * m.fy + m.cy
@@ -86,12 +101,31 @@ class _CameraOptics:
         # the undistorted pixels, in raster order, as positions in canvas_index
         gt_flat = ((r.ravel().astype(np.int64) - v0) * W + c.ravel().astype(np.int64) - u0)
         self.gt_index = np.searchsorted(self.canvas_index, gt_flat)
-        xg, yg = (c.ravel() - m.cx) / m.fx, (r.ravel() - m.cy) / m.fy
-        self.gt_rays = _unit(np.stack([np.ones_like(xg), xg, yg], axis=1)).astype(np.float32)
         self.map_u = (U - u0).reshape(n, n).astype(np.float32)
         self.map_v = (V - v0).reshape(n, n).astype(np.float32)
-        rr = (np.hypot((c - m.cx) / m.fx, (r - m.cy) / m.fy)).astype(np.float32)
-        self.vignette = (1.0 / (1.0 + 0.12 * rr ** 2) ** 2).astype(np.float32)
+
+    def _fisheye(self, c: np.ndarray, r: np.ndarray) -> None:
+        """An equidistant lens: no undistorted canvas can cover its raw image (the undistorted radius
+        tan(theta) is unbounded), so the rays go through the raw pixel centres themselves and the
+        ground truth (at the undistorted pixel centres) is cast separately (``gt_index`` None)."""
+        m, n = self.model, self.cfg.size
+        self.canvas_shape = (n, n)
+        theta_of = {}
+        for ox, oy in _SAMPLE_OFFSETS[self.cfg.samples_per_pixel]:
+            xd, yd = (c.ravel() + ox - m.cx) / m.fx, (r.ravel() + oy - m.cy) / m.fy
+            theta = np.hypot(xd, yd)
+            theta_of[(ox, oy)] = (xd, yd, theta)
+        # pixels whose every sample lies inside the image circle; the rest stay black
+        inside = np.logical_and.reduce([t < FISHEYE_HALF_FIELD_RAD for _, _, t in theta_of.values()])
+        self.canvas_index = np.flatnonzero(inside)
+        self.canvas_rays = []
+        for xd, yd, theta in theta_of.values():
+            s = np.where(theta > 0, np.sin(theta) / np.where(theta > 0, theta, 1.0), 1.0)
+            ray = np.stack([np.cos(theta), xd * s, yd * s], axis=1)[inside]
+            self.canvas_rays.append(ray.astype(np.float32))
+        self.gt_index = None
+        self.map_u = c.astype(np.float32)
+        self.map_v = r.astype(np.float32)
 
 
 def _unit(v: np.ndarray) -> np.ndarray:

@@ -6,8 +6,10 @@ import argparse
 from pathlib import Path
 
 from .. import configs
+from .config import LENSES
 from ..utils import data_root
 from .generation import generate_world, world_folder_name
+from .real_like import export_real_like
 
 
 def main(argv=None, prog=None) -> int:
@@ -28,8 +30,16 @@ def main(argv=None, prog=None) -> int:
     p.add_argument("--overwrite", action="store_true", help="delete an existing world in --out first")
     p.add_argument("--camera-size", type=int, default=None, help="image side in pixels")
     p.add_argument("--camera-rate", type=float, default=None, help="camera frame rate (Hz)")
+    p.add_argument("--camera-lens", choices=LENSES, default=None,
+                   help="radial (the presets': mild distortion) or equidistant (a ~180 deg fisheye with "
+                        "the real mono cameras' far-from-identity LUT; with --camera-size 1024 their geometry)")
     p.add_argument("--route-start", type=float, default=None, help="start this far along the route (m)")
     p.add_argument("--route-length", type=float, default=None, help="drive only this far (m)")
+    p.add_argument("--export-real-like", nargs=2, type=Path, default=None, metavar=("RUNS", "SDK"),
+                   help="also write the runs as a RobotCar user has them: run folders in RUNS (no "
+                        "world.json, no ground truth, gps/gps.csv, timestamps in chunks) and the "
+                        "models/ and extrinsics/ in SDK (mmn.world.real_like)")
+    p.add_argument("--chunks", type=int, default=3, help="with --export-real-like: timestamp chunks (3)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     a = p.parse_args(argv)
     overrides = {}
@@ -37,6 +47,8 @@ def main(argv=None, prog=None) -> int:
         overrides["camera_size"] = a.camera_size
     if a.camera_rate is not None:
         overrides["camera_rate_hz"] = a.camera_rate
+    if a.camera_lens is not None:
+        overrides["camera_lens"] = a.camera_lens
     if a.route_start is not None:
         overrides["drive_route_start_m"] = a.route_start
     if a.route_length is not None:
@@ -56,4 +68,10 @@ def main(argv=None, prog=None) -> int:
     if r.generated and r.seconds > 0:
         print(f"  lidar rays {r.lidar_rays:,}  camera rays {r.camera_rays:,}  "
               f"({(r.lidar_rays + r.camera_rays) / r.seconds / 1e6:.2f} M rays/s overall)")
+    if a.export_real_like:
+        runs_out, sdk_out = a.export_real_like
+        dirs = export_real_like(world, runs_out, sdk_out, chunks=a.chunks,
+                                show_progress=False if a.no_progress else None)
+        print(f"RobotCar-like runs (no ground truth): {len(dirs)} in {runs_out}, SDK folders in {sdk_out}; "
+              f"the held-out traversal is {world.test_run} (--test-run)")
     return 0

@@ -23,6 +23,9 @@ OXFORD_LAT_LON = (51.754, -1.256)
 SDK_INTRINSICS = {"mono_left": (400.0, 400.0, 500.107605, 511.461426),
                   "mono_right": (400.0, 400.0, 502.503754, 490.259033)}
 SDK_IMAGE_SIZE = 1024
+#: Camera lenses: a mild radial distortion, or an equidistant fisheye (r_d = f theta) whose image
+#: circle spans 180 deg.
+LENSES = ("radial", "equidistant")
 _STARTED = "generation.json"     # written when a generation starts (world.json when it ends)
 
 
@@ -71,6 +74,8 @@ class CameraConfig(Config):
 
     size: int = 1024                      # square images, size x size
     rate_hz: float = 16.0
+    lens: str = "radial"                  # "radial" (k1, k2 below) or "equidistant" (a ~180 deg
+                                          # fisheye as on the real RobotCar mono cameras)
     distortion_k1: float = -0.030         # radial distortion in normalised coordinates
     distortion_k2: float = 0.0020
     samples_per_pixel: int = 1            # 1, 2 or 4 (rotated-grid supersampling)
@@ -130,6 +135,8 @@ class WorldConfig(Config):
             raise ConfigError(f"camera size must be even and >= 16, got {self.camera.size}")
         if self.camera.samples_per_pixel not in (1, 2, 4):
             raise ConfigError("samples_per_pixel must be 1, 2 or 4")
+        if self.camera.lens not in LENSES:
+            raise ConfigError(f"camera lens must be one of {LENSES}, got {self.camera.lens!r}")
         if not self.conditions:
             raise ConfigError("a world needs at least one traversal")
 

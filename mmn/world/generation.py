@@ -20,7 +20,7 @@ from ..geometry import xyzrpy_from_se3
 from ..robotcar import (Rig, SDK_EXTRINSICS, write_camera_model, write_extrinsics, write_ins,
                         write_timestamps)
 from ..scene import build_city
-from ..utils import (atomic_path, data_root, progress, read_json, rng, round_floats, temporary_environ,
+from ..utils import (atomic_path, data_root, progress, read_json, rng, round_floats, SINGLE_THREAD_ENV, temporary_environ,
                      write_json_atomic)
 from .camera import camera_model
 from .conditions import Conditions, plan_conditions
@@ -318,9 +318,7 @@ def generate_world(out, preset: str = "small", seed: int = 0, runs: int | None =
         import concurrent.futures as cf
         import multiprocessing as mp
 
-        env = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
-               "MMN_THREADS": "1"}                       # one core per worker process
-        with temporary_environ(env), cf.ProcessPoolExecutor(
+        with temporary_environ(SINGLE_THREAD_ENV), cf.ProcessPoolExecutor(
                 workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
                 initargs=(config.to_dict(), seed, str(out), 1)) as pool:
             futures = []

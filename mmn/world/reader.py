@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DataFormatError, MissingFileError
-from ..robotcar import read_ins, Rig, RobotCarRun
+from ..robotcar import read_ins, Rig, RobotCarRun, RunSet
 from ..scene import Scene
 from ..utils import import_open3d, read_json
 from .config import _STARTED, FORMAT, ORIGIN_NED, WorldConfig
@@ -158,10 +158,12 @@ class GroundTruth:
         return self.ins_true.poses_at(timestamps) @ self.rig.T_ins_camera(camera)
 
 
-class World:
-    """A generated world folder (``world.json`` + runs + ground truth)."""
+class World(RunSet):
+    """A generated world folder (``world.json`` + runs + ground truth); a run source
+    (:mod:`mmn.sources`) that knows the truth."""
 
     report: GenerationReport | None = None
+    has_truth = True
 
     def __init__(self, path):
         self.path = Path(path)
@@ -181,18 +183,6 @@ class World:
     def __repr__(self) -> str:
         return (f"World({str(self.path)!r}, preset={self.preset!r}, seed={self.seed}, "
                 f"runs={len(self.runs)})")
-
-    @property
-    def runs(self) -> list[str]:
-        return list(self.meta["runs"])
-
-    @property
-    def test_run(self) -> str:
-        return self.meta["test_run"]
-
-    @property
-    def train_runs(self) -> list[str]:
-        return [r for r in self.runs if r != self.test_run]
 
     @property
     def preset(self) -> str:
@@ -227,9 +217,16 @@ class World:
             raise MissingFileError(f"no run {name!r} in this world (runs: {', '.join(self.runs)})",
                                    self.path)
 
-    def run(self, name: str) -> RobotCarRun:
+    @property
+    def cameras(self) -> list[str]:
+        return list(self.meta.get("cameras", ["mono_left", "mono_right"]))
+
+    def run_dir(self, name: str) -> Path:
         self._check(name)
-        return RobotCarRun(self.path / name, models_dir=self.models_dir,
+        return self.path / name
+
+    def run(self, name: str) -> RobotCarRun:
+        return RobotCarRun(self.run_dir(name), models_dir=self.models_dir,
                            extrinsics_dir=self.extrinsics_dir)
 
     def truth(self, name: str) -> GroundTruth:

@@ -50,9 +50,9 @@ def render_image(scene, rc, optics: _CameraOptics, T_local_camera: np.ndarray, l
             raw, exposure = _sensor(img, light, cfg, seed)
 
         # Ground truth at the undistorted pixel centres: the canvas's own cast (supersampled images
-        # have no sample there and cast them separately).
+        # and fisheye lenses have no sample there and cast them separately).
         with _stage("ground truth"):
-            if cfg.samples_per_pixel == 1:
+            if cfg.samples_per_pixel == 1 and optics.gt_index is not None:
                 t, prim = primary[0][optics.gt_index], primary[1][optics.gt_index]
             else:
                 t, prim, _ = _cast(rc, o, _rotate32(optics.gt_rays, R), nthreads, exact=False)
