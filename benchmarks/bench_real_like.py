@@ -58,6 +58,8 @@ def main() -> None:
     ap.add_argument("--route-length", type=float, default=130.0, help="metres per traversal (130)")
     ap.add_argument("--rate", type=float, default=3.0, help="camera rate of the generated runs (Hz)")
     ap.add_argument("--runs", type=int, default=3, help="traversals (3: two mapped, one held out)")
+    ap.add_argument("--frame-stride", type=int, default=8,
+                    help="evaluate every n-th held-out query image (8; the cost is per image)")
     ap.add_argument("--keep", action="store_true", help="keep the work folder")
     args = ap.parse_args()
     root = args.out or Path(tempfile.mkdtemp(prefix="mmn-real-like-"))
@@ -76,7 +78,8 @@ def main() -> None:
     t_map = _run(["map", *ws], log)
     t_mine = _run(["dataset", *ws, "--no-progress"], log)
     info = DatasetInfo(root / "ws" / "dataset")
-    t_eval = _run(["evaluate", "--dataset", str(info.root), "--estimator", "vote,magsac", "--frame-stride", "1",
+    t_eval = _run(["evaluate", "--dataset", str(info.root), "--estimator", "vote,magsac",
+                   "--frame-stride", str(args.frame_stride),
                    "--no-progress", "--out", str(root / "eval")], log)
     results = json.loads((root / "eval" / "results.json").read_text())
 
@@ -99,6 +102,11 @@ def main() -> None:
     print(f"\n{'stage':34s} {'s':>8s} {'s/km':>9s} {'per unit':>10s}")
     for name, s, s_km, unit, what in rows:
         print(f"{name:34s} {s:8.1f} {'' if s_km is None else f'{s_km:9.0f}'} {unit:10.3f} {what}")
+    tm = results["info"]["timing_s"]
+    print(f"evaluate's own timing (results.json): embedding {tm['embed_s']:.0f} s (the test submaps' volumes "
+          f"and the queries' patches), localisation {tm['pnp_s']:.0f} s ({tm['pnp_s'] / queries:.1f} s/query over "
+          f"every protocol and estimator), SIFT maps {tm['sift_map_s']:.0f} s; with --frame-stride "
+          f"{args.frame_stride} the submaps' volumes weigh on few queries, so s/query is an upper bound")
     print(f"\ndisk per km: runs {disk['runs'] / km / 1e9:.2f} GB (at {args.rate:g} Hz; x{REAL_CAMERA_HZ / args.rate:.1f} "
           f"at {REAL_CAMERA_HZ:g} Hz), maps {disk['maps'] / km / 1e6:.0f} MB, dataset {disk['dataset'] / km / 1e6:.0f} MB")
     # the paper's scale: the mining cost per image and the map cost per km carry over; images per

@@ -7,7 +7,7 @@ its layer, only from the modules listed before it (``tests/test_layering.py`` ke
 ============  ======================================================================================
 layer         modules
 ============  ======================================================================================
-foundations   errors, utils, configs, geometry, classes, pointcloud
+foundations   errors, utils, pools, configs, geometry, classes, pointcloud
 data          robotcar, scene, world, world_comparison, sources, inputs, lidar_map
 mining        keypoints, mining, dataset
 model         precision, network, checkpoint, synthetic_triplets
@@ -19,7 +19,7 @@ top           demo, cli
 What each holds, and its notebook:
 
 * ``errors`` the kit's exception types; ``utils`` atomic writes, progress bars, seeds, the data
-  root; ``configs`` the one registry of named configurations and their base class; ``geometry``
+  root; ``pools`` where independent work units run (this process, local processes, a Dask cluster); ``configs`` the one registry of named configurations and their base class; ``geometry``
   SE3, rotations, projection; ``classes`` the semantic classes; ``pointcloud`` point-cloud files.
 * ``robotcar`` the Oxford RobotCar readers and writers (01); ``scene`` the procedural city (01);
   ``world`` the simulated RobotCar rig driving it (01); ``world_comparison`` do two worlds agree

@@ -54,6 +54,7 @@ from .evaluation import (add_cross_traversal_arguments, choose_stride, count_tes
                          cross_traversal_config, evaluate, frames_per_test_submap, write_outputs)
 from .dataset import resolve_dataset
 from .inputs import add_input_arguments, folder_of, limit_threads, resolve_world
+from .pools import add_scheduler_argument, SCHEDULER_ENV
 from .pose_voting import checkpoint_likelihood, likelihood_path
 from .precision import PRECISIONS
 from .utils import run_stage
@@ -193,6 +194,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     ap.add_argument("--precision", default="fp32", choices=PRECISIONS,
                     help="embedding precision: fp32 (default: the same numbers on every machine), bf16, or "
                          "auto (bf16 where the CPU has bf16 units: faster there)")
+    add_scheduler_argument(ap)
     ap.add_argument("--no-progress", action="store_true", help="no progress bars")
     return ap
 
@@ -201,6 +203,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     args = build_parser(prog).parse_args(argv)
     if args.no_progress:
         os.environ["MMN_PROGRESS"] = "0"
+    if args.scheduler:                    # every stage of the demo (the data, the evaluation)
+        os.environ[SCHEDULER_ENV] = args.scheduler
     estimators = tuple(e.strip() for e in args.estimator.split(",") if e.strip())
     folder = folder_of(args)              # --dataset, --world, or --runs' workspace
     dataset_dir = folder if args.dataset is not None else None

@@ -20,7 +20,6 @@ Example:
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import json
 import math
@@ -47,7 +46,8 @@ from .pose_voting import checkpoint_likelihood, MatchLikelihood
 from .precision import PRECISIONS, resolve_precision
 from .retrieval import (embed_test_data, embed_volumes, evaluation_submaps, frames_per_submap, plot_recall_curves,
                         recall_curve)
-from .utils import (atomic_path, format_percent, json_default, progress, run_stage, SINGLE_THREAD_ENV, temporary_environ, write_json_atomic,
+from .pools import add_scheduler_argument, local_workers, process_pool, scheduler_address
+from .utils import (atomic_path, format_percent, json_default, progress, run_stage, write_json_atomic,
                     write_text_atomic)
 from .sources import open_source
 
@@ -184,7 +184,7 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
              show_progress: bool | None = None, on_frame=None, likelihood=None,
              imu_tilt_sigma_deg: float = DEFAULT_IMU_TILT_SIGMA_DEG,
              cross_traversal: CrossTraversalConfig | None = None, sift_likelihood: Any = "auto",
-             workers: int | None = None, precision: str = "fp32") -> Evaluation:
+             workers: int | None = None, precision: str = "fp32", scheduler: str | None = None) -> Evaluation:
     """Localise every evaluated query image of the test data under every protocol and estimator.
 
     ``dataset_root``: a built dataset (:func:`mmn.dataset.ensure_dataset`); ``model``: a loaded
@@ -212,7 +212,8 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
     (inlier count).
 
     ``workers`` processes localise the frames (:func:`resolve_workers`; None: one per core, at most
-    2), a submap at a time, while this process embeds the next submap; the records are the same
+    2), a submap at a time, while this process embeds the next submap, or the workers of a Dask
+    cluster (``scheduler``, default ``$MMN_SCHEDULER``: :mod:`mmn.pools`); the records are the same
     for any number of workers (every random draw is seeded per image). ``precision`` of the
     embedding (:mod:`mmn.precision`): "fp32" (default, the same descriptors on every machine),
     "bf16" or "auto".
@@ -293,7 +294,7 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
             if on_frame is not None:
                 on_frame(frame_recs)
 
-    with _frame_pool(n_workers) as pool:
+    with process_pool(n_workers, _frame_worker_init, scheduler=scheduler) as pool:
         pending: list = []                      # in submission order, so records keep the serial order
         t_embed = _time.perf_counter()
         for sd in embed_test_data(model, dataset_root, submaps=units, frame_stride=frame_stride,
@@ -340,7 +341,7 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
             "sift_map": asdict(sift_map or SiftMapConfig()) if "sift_map" in protocols else None,
             "vote": vote_info,
             "model": {"descriptor_dim": int(model.config.descriptor_dim), "preset": model.config.preset},
-            "seed": int(seed), "workers": n_workers, "precision": resolve_precision(precision, model.device),
+            "seed": int(seed), "workers": n_workers, "scheduler": scheduler_address(scheduler), "precision": resolve_precision(precision, model.device),
             "time_s": _time.perf_counter() - t_start,
             "timing_s": timing}
     return Evaluation(records=records, recall=recall, info=info)
@@ -348,26 +349,8 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
 
 def resolve_workers(workers: int | None, num_submaps: int) -> int:
     """Worker processes for the per-frame localisation: ``workers`` (None: one per CPU core, at most
-    2 here), never more than submaps; 1 localises in this process."""
-    if workers is None:
-        workers = min(2, os.cpu_count() or 1)
-    if int(workers) < 1:
-        raise ConfigError(f"workers must be >= 1, got {workers}")
-    return max(1, min(int(workers), int(num_submaps)))
-
-
-@contextlib.contextmanager
-def _frame_pool(workers: int):
-    """A process pool of ``workers`` single-threaded processes (None for 1: localise inline)."""
-    if workers <= 1:
-        yield None
-        return
-    import concurrent.futures as cf
-    import multiprocessing as mp
-
-    with temporary_environ(SINGLE_THREAD_ENV), cf.ProcessPoolExecutor(
-            workers, mp_context=mp.get_context("spawn"), initializer=_frame_worker_init) as pool:
-        yield pool
+    2), never more than the cores or the submaps; 1 localises in this process."""
+    return local_workers(workers, num_submaps, default=min(2, os.cpu_count() or 1))
 
 
 def _frame_worker_init() -> None:
@@ -518,6 +501,7 @@ def build_parser(prog: str | None = None):
                          "autocast, or auto (bf16 where the CPU has bf16 units)")
     ap.add_argument("--workers", type=int, default=None,
                     help="processes that localise the frames (default: one per core, at most 2)")
+    add_scheduler_argument(ap)
     ap.add_argument("--sift-likelihood", default="auto",
                     help="vote's SIFT map likelihood file (default: the dataset's, else the shipped one; "
                          "'none': verify the SIFT map's poses by inlier count)")
@@ -562,7 +546,7 @@ def main(argv=None, prog: str | None = None) -> int:
                   likelihood=likelihood, imu_tilt_sigma_deg=args.imu_tilt_sigma_deg,
                   cross_traversal=cross_traversal_config(args, estimators),
                   sift_likelihood=None if args.sift_likelihood == "none" else args.sift_likelihood,
-                  workers=args.workers, precision=args.precision)
+                  workers=args.workers, precision=args.precision, scheduler=args.scheduler)
     if args.paper_exact:
         ev.info["paper_exact"] = True
     results = write_outputs(ev, out)

@@ -10,7 +10,7 @@ import warnings
 import numpy as np
 import pytest
 
-from mmn import calibration, evaluation as E, lidar_map, sources as S, train as T
+from mmn import calibration, demo, evaluation as E, lidar_map, sources as S, train as T
 from mmn.dataset import cli as dataset_cli, DatasetInfo
 from mmn.dataset.build import format_report
 from mmn.errors import ConfigError, MissingFileError, MMNWarning
@@ -144,3 +144,17 @@ def test_whole_cli_on_robotcar_runs_without_truth(real_like, tiny_world_dataset,
     # the INS-projected pairs still localise (the oracle), far above what the priors alone give
     assert s["oracle"]["success_rate"] > 0.5 > s["prior"]["success_rate"]
     assert "INS pose in the map submap's INS frame" in res["assumptions"]["vote"]["cross reference pose"]
+
+    # the demo on the runs, as a RobotCar user starts it: results.json shaped as on the world itself
+    shapes = []
+    for source in (runs, ["--world", str(world.path)]):
+        out = tmp_path / f"demo{len(shapes)}"
+        assert demo.main(source + ["--checkpoint", str(ckpt), "--estimator", "vote", "--max-frames", "4",
+                                  "--out", str(out), "--no-progress"]) == 0
+        shapes.append(_shape(json.loads((out / "results.json").read_text())))
+    assert shapes[0] == shapes[1]
+
+
+def _shape(x):
+    """The key structure of a JSON document (leaves are "value")."""
+    return {k: _shape(v) for k, v in x.items()} if isinstance(x, dict) else "value"

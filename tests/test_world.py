@@ -417,6 +417,22 @@ def test_fisheye_lens_is_undistorted_by_its_lut(short_world):
             scores = {(dx, dy): ncc(window, dx, dy) for dx in range(-2, 3) for dy in range(-2, 3)}
             aligned.append(max(scores, key=scores.get))
     assert len(aligned) >= 8 and sum(a == (0, 0) for a in aligned) >= 0.75 * len(aligned), aligned
+    # and exactly: over the central 90 % of the undistorted image, the ray the renderer casts where
+    # the LUT samples the raw image (interpolated as the undistortion interpolates) is the pinhole
+    # ray of the pixel, far within 1 px
+    import cv2
+
+    fish = W._CameraOptics(cam, dataclasses.replace(cfg.camera, size=n, lens="equidistant"))
+    rays = np.zeros((n * n, 3), np.float32)
+    rays[fish.canvas_index] = fish.canvas_rays[0]
+    rays = rays.reshape(n, n, 3)
+    lut_u, lut_v = (a.reshape(n, n).astype(np.float32) for a in model.lut)
+    d = np.stack([cv2.remap(rays[..., k], lut_u, lut_v, cv2.INTER_LINEAR) for k in range(3)], -1)
+    u = model.fx * d[..., 1] / d[..., 0] + model.cx
+    v = model.fy * d[..., 2] / d[..., 0] + model.cy
+    central = (np.abs(c - (n - 1) / 2) <= 0.45 * n) & (np.abs(r - (n - 1) / 2) <= 0.45 * n)
+    err = np.hypot(u - c, v - r)[central]
+    assert err.max() < 0.1, err.max()
 
 
 def test_rig_geometry():

@@ -22,7 +22,8 @@ from .. import classes, configs, mining
 from ..errors import ConfigError, DataFormatError, MissingFileError, MMNWarning
 from ..inputs import folder_of
 from ..lidar_map import build_map, load_map
-from ..utils import format_percent, progress, read_json, SINGLE_THREAD_ENV, temporary_environ, write_json_atomic, write_text_atomic
+from ..pools import local_workers, process_pool, scheduler_address
+from ..utils import format_percent, progress, read_json, temporary_environ, write_json_atomic, write_text_atomic
 from ..sources import open_source, RUNS_FILE
 from ..world import ensure_world
 from .reader import _load_npy, _save_npy, DatasetInfo, FORMAT, SCHEMA, TEST_FILES, UNIT_FILES
@@ -170,7 +171,7 @@ def default_output(world_dir: str | os.PathLike, conf: str = "paper", occlusion:
 def build_dataset(world_dir: str | os.PathLike, out: str | os.PathLike | None = None,
                   conf: str = "paper", workers: int = 2, overwrite: bool = False,
                   config: mining.MiningConfig | None = None, show_progress: bool | None = None,
-                  held_out_only: bool = False, **overrides) -> BuildReport:
+                  held_out_only: bool = False, scheduler: str | None = None, **overrides) -> BuildReport:
     """Mine every submap of a run source (a synthetic world or a RobotCar workspace,
     :mod:`mmn.sources`) and write the dataset (resumable; see :mod:`mmn.dataset`). Without ground
     truth (RobotCar runs) the precision against the truth is "not available".
@@ -180,7 +181,9 @@ def build_dataset(world_dir: str | os.PathLike, out: str | os.PathLike | None = 
     the held-out traversal (``world.test_run``): what localisation with a trained checkpoint needs
     (``python -m mmn demo``), about a fifth of the work. Such a dataset is marked partial
     (``dataset.json`` ``partial``); its train and val splits refuse to open, and building again
-    without the flag mines the rest (the mined submaps are kept).
+    without the flag mines the rest (the mined submaps are kept). The submaps are mined in
+    ``workers`` local processes (at most the machine's cores), or on the workers of a Dask cluster
+    (``scheduler``, default ``$MMN_SCHEDULER``: :mod:`mmn.pools`); the files are the same either way.
     """
 
     t_start = time.perf_counter()
@@ -238,7 +241,7 @@ def build_dataset(world_dir: str | os.PathLike, out: str | os.PathLike | None = 
     seconds: dict = {}
     bar = progress(total=len(tasks) + reused, initial=reused, desc="mining submaps", unit="submap",
                    disable=disable)
-    workers = max(1, min(int(workers), 2, len(tasks) or 1))
+    workers = local_workers(workers, len(tasks))
 
     def finished(res: dict) -> None:
         st = res["stats"]
@@ -249,15 +252,12 @@ def build_dataset(world_dir: str | os.PathLike, out: str | os.PathLike | None = 
         bar.update(1)
 
     t_mine = time.perf_counter()
-    if tasks and workers == 1:
-        for task in tasks:
-            finished(_mine_task(task))
-        _WORKER.clear()
-    elif tasks:
-        import multiprocessing as mp
-
-        with temporary_environ(SINGLE_THREAD_ENV), \
-                cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+    with process_pool(workers if tasks else 1, scheduler=scheduler if tasks else None) as pool:
+        if pool is None:
+            for task in tasks:
+                finished(_mine_task(task))
+            _WORKER.clear()
+        else:
             futures = [pool.submit(_mine_task, t) for t in tasks]
             for fut in cf.as_completed(futures):
                 finished(fut.result())
@@ -268,7 +268,7 @@ def build_dataset(world_dir: str | os.PathLike, out: str | os.PathLike | None = 
     complete = meta.get("partial") is None
     report = _report(out, world, cfg, splits, done, meta)
     report["timing"] = {"maps_s": t_maps, "mining_s": t_mine, "total_s": time.perf_counter() - t_start,
-                        "workers": workers, "mined_submaps": len(tasks), "reused_submaps": reused,
+                        "workers": workers, "scheduler": scheduler_address(scheduler), "mined_submaps": len(tasks), "reused_submaps": reused,
                         "seconds_per_submap": seconds}
     write_json_atomic(out / "report.json", report)
     (out / _BUILDING).unlink(missing_ok=True)

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from .. import configs
 from ..inputs import add_input_arguments, world_from_args
+from ..pools import add_scheduler_argument
 from .build import build_dataset
 
 
@@ -21,7 +22,8 @@ def main(argv=None, prog=None) -> int:
     p.add_argument("--conf", dest="mining_preset", help=argparse.SUPPRESS)   # the name before --mining-preset
     p.add_argument("--out", type=Path, default=None,
                    help="output folder (default WORLD/dataset, WORLD/dataset-<preset> for other mining presets)")
-    p.add_argument("--workers", type=int, default=2, help="processes (at most 2; default 2)")
+    p.add_argument("--workers", type=int, default=2, help="local processes (at most the cores; default 2)")
+    add_scheduler_argument(p)
     occ = p.add_mutually_exclusive_group()
     occ.add_argument("--no-occlusion", dest="occlusion", action="store_false", default=None,
                      help="mine without the occlusion test")
@@ -49,7 +51,7 @@ def main(argv=None, prog=None) -> int:
     world = world_from_args(a)
     res = build_dataset(world.path, a.out, conf=a.mining_preset, workers=a.workers, overwrite=a.overwrite,
                         show_progress=False if a.no_progress else None, held_out_only=a.held_out_only,
-                        **overrides)
+                        scheduler=a.scheduler, **overrides)
     print(res.table())
     print(f"-> {res.path}")
     return 0

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from .. import configs
 from .config import LENSES
+from ..pools import add_scheduler_argument
 from ..utils import data_root
 from .generation import generate_world, world_folder_name
 from .real_like import export_real_like
@@ -40,6 +41,7 @@ def main(argv=None, prog=None) -> int:
                         "world.json, no ground truth, gps/gps.csv, timestamps in chunks) and the "
                         "models/ and extrinsics/ in SDK (mmn.world.real_like)")
     p.add_argument("--chunks", type=int, default=3, help="with --export-real-like: timestamp chunks (3)")
+    add_scheduler_argument(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     a = p.parse_args(argv)
     overrides = {}
@@ -57,7 +59,8 @@ def main(argv=None, prog=None) -> int:
                                                                not a.no_ins_error)
     world = generate_world(out, preset=a.world_preset, seed=a.seed, runs=a.runs,
                            ins_error=not a.no_ins_error, workers=a.workers, overwrite=a.overwrite,
-                           show_progress=False if a.no_progress else None, **overrides)
+                           show_progress=False if a.no_progress else None, scheduler=a.scheduler,
+                           **overrides)
     r = world.report
     print(r.summary())
     for t in world.meta["traversals"]:

@@ -19,8 +19,9 @@ from ..errors import ConfigError, MMNWarning
 from ..geometry import xyzrpy_from_se3
 from ..robotcar import (Rig, SDK_EXTRINSICS, write_camera_model, write_extrinsics, write_ins,
                         write_timestamps)
+from ..pools import process_pool, scheduler_address
 from ..scene import build_city
-from ..utils import (atomic_path, data_root, progress, read_json, rng, round_floats, SINGLE_THREAD_ENV, temporary_environ,
+from ..utils import (atomic_path, data_root, progress, read_json, rng, round_floats,
                      write_json_atomic)
 from .camera import camera_model
 from .conditions import Conditions, plan_conditions
@@ -225,7 +226,7 @@ def _tasks_for(plan: RunPlan) -> list[_Work]:
 def generate_world(out, preset: str = "small", seed: int = 0, runs: int | None = None,
                    ins_error: bool = True, workers: int = 2, overwrite: bool = False,
                    config: WorldConfig | None = None, show_progress: bool | None = None,
-                   **overrides) -> "World":
+                   scheduler: str | None = None, **overrides) -> "World":
     """Generate (or resume) a world in ``out`` and return it as a :class:`World`.
 
     ``preset`` names a world preset (``mmn.configs.names("world")``); ``runs``
@@ -233,7 +234,8 @@ def generate_world(out, preset: str = "small", seed: int = 0, runs: int | None =
     poses into ``gps/ins.csv``; ``overrides`` change preset fields (``camera_size=320``,
     ``drive_route_length_m=200`` ...; see :func:`mmn.world.config.preset`). Finished traversals are
     kept; partial ones are redone (their complete frames are kept). ``workers`` processes (at most 2
-    are useful on the target machine) share the frames and scans.
+    are useful on the target machine) share the frames and scans, or the workers of a Dask cluster
+    (``scheduler``, default ``$MMN_SCHEDULER``: :mod:`mmn.pools`); the files are the same.
     """
     t_start = time.perf_counter()
     out = Path(out)
@@ -306,7 +308,7 @@ def generate_world(out, preset: str = "small", seed: int = 0, runs: int | None =
             bar_runs.update(1)
 
     workers = max(1, int(workers))
-    if pending and workers == 1:
+    if pending and workers == 1 and scheduler_address(scheduler) is None:
         _worker_init(config.to_dict(), seed, str(out), 0)
         try:
             for p in pending:
@@ -316,11 +318,9 @@ def generate_world(out, preset: str = "small", seed: int = 0, runs: int | None =
             _WORKER.clear()
     elif pending:
         import concurrent.futures as cf
-        import multiprocessing as mp
 
-        with temporary_environ(SINGLE_THREAD_ENV), cf.ProcessPoolExecutor(
-                workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
-                initargs=(config.to_dict(), seed, str(out), 1)) as pool:
+        with process_pool(workers, _worker_init, (config.to_dict(), seed, str(out), 1),
+                          scheduler=scheduler) as pool:
             futures = []
             for p in pending:            # the workers render traversal k while k + 1 is prepared
                 futures += [pool.submit(_run_task, t) for t in prepare(p)]
@@ -379,7 +379,7 @@ def ensure_world(preset: str = "small", seed: int = 0, root=None, runs: int | No
         w = World(out)
         if w.preset == preset and w.seed == seed:
             overrides = {k: v for k, v in kwargs.items()
-                         if k not in ("overwrite", "config", "show_progress")}
+                         if k not in ("overwrite", "config", "show_progress", "scheduler")}
             try:
                 expected = None if kwargs.get("config") is not None else configs.get(
                     "world", preset, runs=runs, ins_error=ins_error, **overrides).to_dict()
