@@ -217,10 +217,6 @@ class RobotCarRuns(RunSet):
         self._check(name)
         return None
 
-    def conditions(self, name: str) -> None:
-        self._check(name)
-        return None
-
 
 def open_source(path) -> "World | RobotCarRuns":
     """The run source in ``path``: a generated world (``world.json``) or a RobotCar workspace
