@@ -61,7 +61,7 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, DistributedSampler
 
 from . import __version__, configs, network
-from .dataset import RetrievalSet, TripletDataset
+from .dataset import DatasetInfo, RetrievalSet, select_units, TripletDataset
 from .errors import ConfigError, MissingFileError, MMNWarning
 from .configs import Config
 from .checkpoint import (CHECKPOINT_FORMAT, export_checkpoint, load_model_state, parameter_hash,
@@ -110,6 +110,8 @@ class TrainConfig(Config):
     overwrite: bool = False               # start afresh even if ``out`` already holds a run
     max_steps: int | None = None          # stop after this many optimiser steps in total
     epoch_size: int | None = None         # triplets per epoch, a fresh seeded subset each epoch (None: all)
+    train_places: float | None = None     # share of the training places kept (a seeded draw; None: all)
+    train_traversals: int | None = None   # training traversals kept, every place of each (None: all)
     hard_negatives: bool = False          # in-batch hardest negatives (beyond the paper)
     all_negatives: bool = False           # every in-batch volume of another keypoint (beyond the paper)
     exclude_false_negatives: bool = False  # passed to the dataset's negative sampler
@@ -143,6 +145,10 @@ class TrainConfig(Config):
             raise ConfigError(f"max_steps must be >= 0, got {cfg.max_steps}")
         if cfg.epoch_size is not None and cfg.epoch_size < 1:
             raise ConfigError(f"epoch_size must be >= 1, got {cfg.epoch_size}")
+        if cfg.train_places is not None and not 0 < cfg.train_places <= 1:
+            raise ConfigError(f"train_places must be in (0, 1], got {cfg.train_places}")
+        if cfg.train_traversals is not None and cfg.train_traversals < 1:
+            raise ConfigError(f"train_traversals must be >= 1, got {cfg.train_traversals}")
         if cfg.hard_negatives and cfg.all_negatives:
             raise ConfigError("choose --hard-negatives or --all-negatives, not both")
         return cfg
@@ -205,7 +211,11 @@ def open_datasets(config: TrainConfig, num_points: int, with_val: bool = True):
     root = Path(spec)
     if not root.exists():
         raise MissingFileError("dataset folder not found (build it with 'python -m mmn dataset')", root)
-    train_set = TripletDataset(root, split="train", num_points=num_points,
+    units = None
+    if config.train_places is not None or config.train_traversals is not None:
+        units = select_units(DatasetInfo(root), "train", places=config.train_places,
+                             traversals=config.train_traversals, seed=config.seed)
+    train_set = TripletDataset(root, split="train", num_points=num_points, units=units,
                                exclude_false_negatives=config.exclude_false_negatives, seed=config.seed)
     val_set = RetrievalSet(root, split=config.val_split, num_points=num_points) if with_val else None
     return train_set, val_set
@@ -970,6 +980,10 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--epoch-size", type=int, default=None,
                    help="triplets per epoch: a fresh seeded subset of the training pairs each epoch, so that "
                         "a large dataset is still validated and checkpointed often (default: all pairs)")
+    p.add_argument("--train-places", type=float, default=None, metavar="SHARE",
+                   help="train on a seeded share (0, 1] of the training places only (data-scaling studies)")
+    p.add_argument("--train-traversals", type=int, default=None, metavar="N",
+                   help="train on N of the training traversals only, every place of each (conditions per place)")
     p.add_argument("--hard-negatives", action="store_true", help="in-batch hardest negatives (beyond the paper)")
     p.add_argument("--all-negatives", action="store_true",
                    help="the loss over every in-batch volume of another keypoint, B - 1 negatives per anchor "

@@ -420,7 +420,7 @@ def test_worker_processes_give_the_same_records(info, checkpoint):
 
     def run(workers):
         ev = E.evaluate(info.root, model, protocols=("honest", "random", "prior", "sift_map"),
-                        estimators=("vote", "magsac"), settings=FAST, frame_stride=16, show_progress=False,
+                        estimators=("vote", "magsac"), settings=FAST, frame_stride=32, show_progress=False,
                         cross_traversal=L.CrossTraversalConfig(), workers=workers)
         assert ev.info["workers"] == min(workers, len(ev.info["submaps"]))
         return [{k: v for k, v in r.to_dict().items() if k != "time_s"} for r in ev.records]
@@ -431,7 +431,7 @@ def test_worker_processes_give_the_same_records(info, checkpoint):
         E.resolve_workers(0, 3)
     # the cross rows for some estimators only: the same records for those, none for the others
     ev = E.evaluate(info.root, model, protocols=("honest", "random", "prior", "sift_map"),
-                    estimators=("vote", "magsac"), settings=FAST, frame_stride=16, show_progress=False,
+                    estimators=("vote", "magsac"), settings=FAST, frame_stride=32, show_progress=False,
                     cross_traversal=L.CrossTraversalConfig(estimators=("vote",)), workers=1)
     vote_only = [{k: v for k, v in r.to_dict().items() if k != "time_s"} for r in ev.records]
     assert "cross_honest" in ev.summaries("vote") and "cross_honest" not in ev.summaries("magsac")

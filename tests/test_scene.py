@@ -144,6 +144,29 @@ def test_larger_preset_has_a_gently_curving_street():
         CityConfig(road_width_m=(10.0, 7.0))
 
 
+def test_meandering_route_is_long_and_never_runs_into_itself():
+    """The large preset's rule: turns keep the heading within 90 degrees of the start, so a route
+    ten times small's is laid out and keeps its clearance from every earlier part of itself; the
+    rule is off in the other presets (their cities are unchanged)."""
+    from scipy.spatial import cKDTree
+    from mmn.scene.streets import plan_route
+
+    assert configs.get("city", "large").meander and configs.get("city", "large").route_length_m >= 10000
+    assert not any(configs.get("city", n).meander for n in ("tiny", "small", "full"))
+    cfg = configs.get("city", "large").replace(route_length_m=6000.0)
+    network = plan_route(cfg, seed=1, kerb_radius=5.5)
+    xy = network.route_xy
+    s = np.r_[0, np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))]
+    np.testing.assert_allclose(s[-1], 6000.0, rtol=1e-3)
+    pairs = cKDTree(xy).query_pairs(cfg.route_clearance_m - 1.0, output_type="ndarray")
+    along = np.abs(s[pairs[:, 0]] - s[pairs[:, 1]])
+    assert along.max() < cfg.route_clearance_m + 60.0 + 40.0   # only neighbours along the route
+    heading = np.unwrap(network.route_heading)
+    assert np.ptp(heading) <= np.pi + 1.0                     # never turned back on itself
+    start = np.c_[np.cos(network.route_heading[0]), np.sin(network.route_heading[0])][0]
+    assert xy[-1] @ start > 1000.0                          # it progresses away from the start
+
+
 def test_ground_down_matches_the_mesh(city, summer, rs):
     rng = np.random.default_rng(1)
     lane = city.lane_xy()[::20]

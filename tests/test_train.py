@@ -530,3 +530,46 @@ def test_augmentation_is_applied_in_training(base_run, tmp_path):
 def test_paper_preset_trains_with_adam_at_the_papers_rate():
     cfg = T.TrainConfig(preset="paper").resolved()
     assert cfg.lr == T.PAPER_LEARNING_RATE == 6e-5 and cfg.batch_size == 64 and cfg.epochs == 20
+
+
+def test_training_subsets_by_place_and_traversal(tiny_world_dataset):
+    """--train-places / --train-traversals (the data-scaling study): places are the same streets
+    seen by several traversals, a share of them keeps every traversal of each, N traversals keep
+    every place, the draw is seeded and recorded."""
+    from mmn.dataset import DatasetInfo, select_units, unit_places
+
+    info = DatasetInfo(tiny_world_dataset)
+    units = info.units("train")
+    ids = unit_places(info, units)
+    runs = sorted({e["run"] for e in units})
+    assert len(runs) >= 2
+    # the world's traversals drive one route and cut it at the same distances, so the truth is
+    # that one place is one submap index, in every traversal
+    for a, ia in zip(units, ids):
+        for b, ib in zip(units, ids):
+            assert (ia == ib) == (a["submap"] == b["submap"]), (a["dir"], b["dir"])
+    n_places = len(set(ids.tolist()))
+    assert n_places >= 3 and n_places < len(units)
+
+    half = select_units(info, "train", places=0.5, seed=0)
+    kept = {int(ids[[u["dir"] for u in units].index(e["dir"])]) for e in half}
+    assert len(kept) == round(0.5 * n_places)
+    assert {e["run"] for e in half} == set(runs)                     # every traversal of each place
+    assert all(e in half for e, i in zip(units, ids) if int(i) in kept)
+    assert select_units(info, "train", places=0.5, seed=0) == half   # seeded
+    assert any(select_units(info, "train", places=0.5, seed=s) != half for s in range(1, 6))
+    one = select_units(info, "train", traversals=1, seed=0)
+    assert len({e["run"] for e in one}) == 1
+    assert len({int(ids[[u["dir"] for u in units].index(e["dir"])]) for e in one}) >= n_places - 1
+    for bad in ({"places": 0.0}, {"places": 1.5}, {"traversals": len(runs) + 1}):
+        with pytest.raises(ConfigError):
+            select_units(info, "train", **bad)
+
+    cfg = _config(Path("unused"), data=str(tiny_world_dataset), train_places=0.5)
+    train_set, _ = T.open_datasets(cfg.resolved(), num_points=64, with_val=False)
+    assert [e["dir"] for e in train_set.units] == [e["dir"] for e in half]
+    assert len(train_set) == sum(e["pairs"] for e in half)
+    assert set(np.unique(train_set.pair_unit)) == set(range(len(half)))
+    assert "--train-places 0.5" in cfg.command_line()
+    with pytest.raises(ConfigError):
+        T.TrainConfig(train_places=2.0).resolved()

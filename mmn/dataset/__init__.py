@@ -63,8 +63,8 @@ The parts:
 * :mod:`~mmn.dataset.cli` the command line (:func:`main`; ``python -m mmn.dataset``).
 """
 
-from .reader import (_load_npy, DatasetInfo, FORMAT, resample_volume, RetrievalSet, SCHEMA, TEST_FILES,
-                     TripletDataset, UNIT_FILES)
+from .reader import (_load_npy, DatasetInfo, FORMAT, resample_volume, RetrievalSet, SCHEMA, select_units,
+                     TEST_FILES, TripletDataset, unit_places, UNIT_FILES)
 from .queries import load_test_queries, TestQuery
 from .figures import find_examples, plot_examples, plot_precision, plot_statistics
 from .build import (assign_splits, build_dataset, BuildReport, dataset_from_args, default_output,
@@ -74,7 +74,7 @@ from .cli import main
 __all__ = [
     # reader
     "FORMAT", "UNIT_FILES", "TEST_FILES", "SCHEMA", "DatasetInfo", "resample_volume", "TripletDataset",
-    "RetrievalSet",
+    "RetrievalSet", "unit_places", "select_units",
     # queries
     "TestQuery", "load_test_queries",
     # figures

@@ -1,7 +1,9 @@
 """Reading a built dataset: the format (file names, the schema written into ``dataset.json``),
 :class:`DatasetInfo` (the folder, its splits and units), :func:`resample_volume` (seeded
 subsampling of stored volumes) and the loaders :class:`TripletDataset` (training triplets with the
-authors' negative sampling) and :class:`RetrievalSet` (all volumes of each submap, for validation).
+authors' negative sampling) and :class:`RetrievalSet` (all volumes of each submap, for validation);
+:func:`unit_places` and :func:`select_units` (a seeded share of the training places or traversals,
+for data-scaling studies).
 """
 
 from __future__ import annotations
@@ -163,6 +165,74 @@ def resample_volume(volume: np.ndarray, num_real: int, num_points: int, seed_key
     return out
 
 
+def unit_places(info: DatasetInfo, units: list[dict], radius_m: float = 30.0) -> np.ndarray:
+    """A place id per unit: units whose keypoints' centroids (world frame) lie within ``radius_m``
+    of a place's first unit share its id (the same street seen by several traversals).
+
+    Args:
+        info: the dataset.
+        units: units of one split (:meth:`DatasetInfo.units`).
+        radius_m: how near two submaps' centroids must be to count as one place (half a 60 m
+            submap by default).
+
+    Returns:
+        (len(units),) int64 place ids, numbered 0, 1, ... in order of first appearance.
+    """
+    centres = []
+    for e in units:
+        k = _load_npy(info.root / e["dir"] / "keypoints.npy")
+        centres.append(k["position_world"].mean(axis=0) if len(k) else np.full(3, np.nan))
+    places = np.full(len(units), -1, np.int64)
+    firsts: list[np.ndarray] = []
+    for u, c in enumerate(centres):
+        for pid, f in enumerate(firsts):
+            if np.all(np.isfinite(c)) and np.linalg.norm(c - f) <= radius_m:
+                places[u] = pid
+                break
+        else:
+            places[u] = len(firsts)
+            firsts.append(c)
+    return places
+
+
+def select_units(info: DatasetInfo, split: str = "train", places: float | None = None,
+                 traversals: int | None = None, seed: int = 0) -> list[dict]:
+    """A seeded subset of a split's units: a share of its places, and of its traversals.
+
+    Args:
+        info: the dataset.
+        split: the split to subset.
+        places: the share (0, 1] of the split's places (:func:`unit_places`) kept, at least one; the
+            places are drawn without replacement. None keeps every place.
+        traversals: how many of the split's traversals are kept (drawn without replacement), every
+            place of each: conditions per place. None keeps them all.
+        seed: the draw's seed (its own streams, ``"places"`` and ``"traversals"``).
+
+    Returns:
+        The kept units, in the split's order.
+
+    Example:
+        >>> half = select_units(DatasetInfo(root), "train", places=0.5)      # doctest: +SKIP
+    """
+    units = info.units(split)
+    keep = np.ones(len(units), bool)
+    if places is not None:
+        if not 0 < float(places) <= 1:
+            raise ConfigError(f"the share of training places must be in (0, 1], got {places}")
+        ids = unit_places(info, units)
+        n = len(np.unique(ids))
+        chosen = rng(seed, "places").permutation(n)[:max(1, int(round(float(places) * n)))]
+        keep &= np.isin(ids, chosen)
+    if traversals is not None:
+        runs = sorted({e["run"] for e in units})
+        if not 1 <= int(traversals) <= len(runs):
+            raise ConfigError(f"the split {split!r} has {len(runs)} traversals; cannot keep {traversals}",
+                              info.root / "dataset.json")
+        chosen_runs = {runs[i] for i in rng(seed, "traversals").permutation(len(runs))[:int(traversals)]}
+        keep &= np.array([e["run"] in chosen_runs for e in units], bool)
+    return [e for e, k in zip(units, keep) if k]
+
+
 class _VolumeTable:
     """Every volume of a split: unit, row, run, submap, cameras, world position, real points."""
 
@@ -220,11 +290,14 @@ class TripletDataset:
     ``exclude_false_negatives=True`` never draws the positive's own volume nor a volume whose
     keypoint lies within ``false_negative_radius_m`` of the positive's in the world frame (the same
     place in another submap or traversal).
+
+    ``units`` (default: all of the split's) restricts it to some of the split's units, e.g.
+    :func:`select_units`.
     """
 
     def __init__(self, root, split: str = "train", num_points: int = 1024,
                  exclude_false_negatives: bool = False, seed: int = 0, negatives: str = "authors",
-                 false_negative_radius_m: float = 2.0):
+                 false_negative_radius_m: float = 2.0, units: list[dict] | None = None):
         import torch  # noqa: F401  (fail early with the usual message if torch is missing)
 
         if negatives not in ("authors", "any"):
@@ -240,7 +313,7 @@ class TripletDataset:
         self.negatives = negatives
         self.false_negative_radius_m = float(false_negative_radius_m)
         self.epoch = 0
-        units = self.info.units(split)
+        units = self.info.units(split) if units is None else list(units)
         self.units = units
         dirs = [e["dir"] for e in units]
         self.volumes_table = _VolumeTable(self.info, units)

@@ -1,5 +1,5 @@
 """The city's configuration: :class:`CityConfig`, every knob of the procedural city, and its presets
-(``mmn.configs.get("city", name)``: tiny, small, full)."""
+(``mmn.configs.get("city", name)``: tiny, small, full, large)."""
 
 from __future__ import annotations
 
@@ -23,6 +23,8 @@ class CityConfig(Config):
     route_length_m: float = 1000.0
     street_length_m: tuple = (120.0, 260.0)      # route length per street between two turns
     route_clearance_m: float = 80.0              # min distance between non-adjacent route parts
+    meander: bool = False                        # turns keep the heading within 90 deg of the start
+                                                 # (long routes that never run into themselves)
     curved_street: bool = True                   # one longer, gently curving street
     curve_radius_m: tuple = (180.0, 320.0)
     curve_angle_deg: tuple = (18.0, 35.0)
@@ -91,3 +93,6 @@ configs.register("city", "tiny", CityConfig(route_length_m=300.0, street_length_
 configs.register("city", "small", CityConfig(), "about 1 km of route (the default)")
 configs.register("city", "full", CityConfig(route_length_m=5000.0, street_length_m=(140.0, 320.0),
                                             leaf_clusters=(1000, 1600)), "about 5 km of route")
+configs.register("city", "large", CityConfig(route_length_m=11500.0, street_length_m=(140.0, 320.0),
+                                             leaf_clusters=(1000, 1600), meander=True),
+                 "about 11.5 km of distinct streets (training at scale)")

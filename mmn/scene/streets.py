@@ -273,6 +273,7 @@ def _try_route(cfg, kerb_radius, g, step):
     """
     total = float(cfg.route_length_m)
     psi = float(g.uniform(0, 2 * np.pi))
+    psi0 = psi
     pos = np.zeros(2)
     pts, psis = [], []
     streets, junctions = [], []
@@ -323,6 +324,8 @@ def _try_route(cfg, kerb_radius, g, step):
         w_next = float(g.uniform(*cfg.road_width_m))
         radius = float(np.clip(kerb_radius + max(w, w_next) / 2, 8.0, 12.0))
         turn = float(g.choice([-1.0, 1.0]))
+        if cfg.meander and abs(_wrap_angle(psi + turn * np.pi / 2 - psi0)) > np.pi / 2 + 0.7:
+            turn = -turn   # back towards the start heading: a staircase never runs into itself
         for _ in range(2):
             Pa, Sa = _sample_arc(pos, psi, radius, turn * np.pi / 2, step)
             if _clear(Pa, pts, cfg.route_clearance_m, 60.0):
@@ -339,6 +342,10 @@ def _try_route(cfg, kerb_radius, g, step):
         k += 1
     xy = np.concatenate(pts)
     return dict(xy=xy, psi=np.concatenate(psis), streets=streets, junctions=junctions)
+
+
+def _wrap_angle(a: float) -> float:
+    return float((a + np.pi) % (2 * np.pi) - np.pi)
 
 
 def _clear(P, previous, clearance, skip_recent):

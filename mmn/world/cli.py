@@ -19,7 +19,7 @@ def main(argv=None, prog=None) -> int:
         description="Generate a synthetic Oxford-RobotCar world: traversals of a procedural city "
                     "in the RobotCar layout, plus ground truth (true poses, scene, classes, depth).")
     p.add_argument("--world-preset", default="small", choices=configs.names("world"),
-                   help="tiny (CI), small (default, students), full (paper scale), fixture")
+                   help="tiny (CI), small (default, students), large (training at scale), full (paper scale), fixture")
     p.add_argument("--preset", dest="world_preset", help=argparse.SUPPRESS)   # the name before --world-preset
     p.add_argument("--seed", type=int, default=0, help="world seed (same seed -> identical files)")
     p.add_argument("--out", type=Path, default=None,

@@ -190,6 +190,8 @@ def _conditions_for(base: tuple, runs: int) -> tuple:
 #         10,837 pairs in 9.2 min, 288^2 at 6 Hz 11,043 pairs in 8.5 min. Pairs grow with the frame
 #         rate (views per track) and the traversals, not with the resolution; the time grows with
 #         all three (--camera-rate, --runs, --camera-size).
+#   large 6 x 11.5 km of distinct streets (a meandering route), small's cameras: ~11x small's
+#         training places and 5 mapping traversals in place of 4 (issue 16's training world).
 #   full  8 x 5 km, 1024^2 at 8 Hz: ~1.5 s per image per core, about a day on 2 cores (use --runs,
 #         --camera-rate, --camera-size to trade scale for time).
 # A side-camera frame every ~2-3 m still shows a facade point in 5-10 frames (tiny: median 10).
@@ -206,6 +208,10 @@ _PRESETS = {
     "small": WorldConfig(
         preset="small", city="small",
         conditions=("sunny_morning", "overcast", "dusk", "sunny_afternoon", "winter_cloudy"),
+        camera=CameraConfig(size=288, rate_hz=5.0, samples_per_pixel=1)),
+    "large": WorldConfig(
+        preset="large", city="large",
+        conditions=("sunny_morning", "overcast", "dusk", "autumn_rain", "sunny_afternoon", "winter_cloudy"),
         camera=CameraConfig(size=288, rate_hz=5.0, samples_per_pixel=1)),
     "full": WorldConfig(
         preset="full", city="full",
@@ -251,5 +257,6 @@ def preset(name: str, runs: int | None = None, ins_error: bool = True, **overrid
 for _name, _description in (("fixture", "the committed test fixture: 40 m of one traversal"),
                             ("tiny", "CI and quick exercises: 3 traversals of 300 m"),
                             ("small", "the students' default: 5 traversals of 1 km"),
+                            ("large", "training at scale: 6 traversals of 11.5 km, small's cameras"),
                             ("full", "8 traversals of 5 km at the real camera resolution")):
     configs.register("world", _name, lambda _n=_name, **kw: preset(_n, **kw), _description)
