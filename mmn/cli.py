@@ -23,7 +23,7 @@ STAGES = {
     "calibrate": ("mmn.calibration", "fit a match likelihood (a checkpoint's, or --sift-map the SIFT map's) for the vote estimator"),
     "demo": ("mmn.demo", "the whole pipeline on one world, end to end"),
     "failures": ("mmn.failures", "failure analysis of the localisation (per class, per cause, Fig. 9)"),
-    "exercises": ("mmn.exercises", "strip notebook solutions for students, or check a notebook"),
+    "exercises": ("mmn.exercises", "student copies of the notebooks, grading a notebook or a class"),
 }
 
 

@@ -1,9 +1,11 @@
-"""Exercises: strip (nbgrader's replacement), the notebooks' exercise cells, every checker, and that
-stripped notebooks fail exactly their checks while everything else still runs.
+"""Exercises: strip (nbgrader's replacement), the notebooks' exercise cells, every checker and its
+hidden cases (which a wrapper around the kit's implementation fails), fast grading and gradebooks,
+and that stripped notebooks fail exactly their checks while everything else still runs.
 
 Cost: the checker tests are pure Python (seconds). Two small kernels run the exercise cells of every
-notebook at once (stripped, then with the solutions); one stripped notebook (the cheapest) runs end
-to end through ``check_notebook`` on the tiny preset. The other notebooks' non-exercise cells are
+notebook at once (stripped, then with the solutions); fast grading runs a kernel per notebook for two
+notebooks and two students; one stripped notebook (the cheapest) runs end to end through
+``check_notebook`` on the tiny preset. The other notebooks' non-exercise cells are
 byte-identical to the committed ones, which nbval already executes, and a static check proves they
 never read a name an exercise cell binds; ``MMN_TEST_STRIPPED=all`` executes every stripped notebook.
 """
@@ -22,8 +24,9 @@ import pytest
 import torch
 
 from mmn import exercises as X
+from mmn.exercises.keypoints import _test_cloud
 from mmn import geometry, localize, mining, network, retrieval
-from mmn.errors import ConfigError, DataFormatError
+from mmn.errors import ConfigError, DataFormatError, MissingFileError
 
 NOTEBOOKS = Path(__file__).resolve().parent.parent / "notebooks"
 NOTEBOOK_PATHS = sorted(NOTEBOOKS.glob("[0-9][0-9]_*.ipynb"))
@@ -162,23 +165,37 @@ def test_markers_only_in_solution_cells(path):
     nb = nbformat.read(path, as_version=4)
     for i, cell in enumerate(nb.cells):
         src = cell.source
-        if X.BEGIN_DELIMITER in src or X.END_DELIMITER in src or X.BEGIN_HIDDEN in src:
-            assert cell.metadata.get("nbgrader", {}).get("solution"), f"cell {i} has markers"
+        md = cell.metadata.get("nbgrader", {})
+        if X.BEGIN_DELIMITER in src or X.END_DELIMITER in src:
+            assert md.get("solution"), f"cell {i} has solution markers"
+        if X.BEGIN_HIDDEN in src or X.END_HIDDEN in src:      # nbgrader: hidden tests in grade cells
+            assert md.get("grade") and not md.get("solution"), f"cell {i} has hidden-test markers"
     X.strip_notebook(nb, path)          # balanced everywhere
 
 
 @pytest.mark.parametrize("path", WITH_EXERCISES, ids=lambda p: p.stem)
 def test_exercise_cells_follow_nbgrader_conventions(path):
+    """Two or three auto-graded exercises and at least one written answer per notebook, each with
+    nbgrader's metadata; every check cell runs hidden cases (removed from student copies)."""
     nb = nbformat.read(path, as_version=4)
     nbformat.validate(nb)
     grade_ids = [c.metadata["nbgrader"]["grade_id"] for c in nb.cells if "nbgrader" in c.get("metadata", {})]
     assert len(grade_ids) == len(set(grade_ids)), "nbgrader grade_ids must be unique in a notebook"
     exercises = X.list_exercises(nb)
-    assert 1 <= len(exercises) <= 3
-    for e in exercises:
+    auto = [e for e in exercises if e["kind"] == "auto"]
+    manual = [e for e in exercises if e["kind"] == "manual"]
+    assert 2 <= len(auto) <= 3 and len(manual) >= 1, [e["id"] for e in exercises]
+    assert len({e["points"] for e in auto}) >= 1 and all(e["points"] > 0 for e in exercises)
+    for e in manual:
+        assert e["prompt"] is not None and e["answer"] is not None and e["prompt"] < e["answer"], e
+        md = nb.cells[e["answer"]].metadata["nbgrader"]
+        assert nb.cells[e["answer"]].cell_type == "markdown"
+        assert md["solution"] and md["grade"] and not md["locked"] and md["points"] > 0
+        assert nb.cells[e["answer"]].source.count(X.BEGIN_SOLUTION) == 1     # a model answer for graders
+    for e in auto:
         assert e["prompt"] is not None and e["solution"] is not None and e["check"] is not None, e
         assert e["prompt"] < e["solution"] < e["check"], "prompt, solution, check in this order"
-        for role in X.ROLES:
+        for role in ("prompt", "solution", "check"):
             md = nb.cells[e[role]].metadata["nbgrader"]
             assert md["schema_version"] == 3 and re.fullmatch(r"[A-Za-z0-9_\-]+", md["grade_id"])
             assert md["solution"] == (role == "solution") and md["grade"] == (role == "check")
@@ -191,7 +208,12 @@ def test_exercise_cells_follow_nbgrader_conventions(path):
             assert isinstance(node, (ast.Import, ast.ImportFrom, ast.FunctionDef)), ast.dump(node)[:80]
         fn = [n.name for n in ast.parse(sol).body if isinstance(n, ast.FunctionDef)]
         assert len(fn) == 1 and fn[0].startswith("my_")
-        assert re.search(rf"mmn\.exercises\.check_\w+\({fn[0]}\)", nb.cells[e["check"]].source)
+        check = nb.cells[e["check"]].source
+        assert re.search(rf"mmn\.exercises\.check_\w+\({fn[0]}\)", check)
+        hidden = check[check.index(X.BEGIN_HIDDEN):check.index(X.END_HIDDEN)]
+        assert re.search(rf"mmn\.exercises\.check_\w+\({fn[0]}, hidden=True\)", hidden), check
+        prompt = nb.cells[e["prompt"]].source
+        assert "softplus" not in prompt                           # the task, not the formula
 
 
 @pytest.mark.parametrize("path", WITH_EXERCISES, ids=lambda p: p.stem)
@@ -199,7 +221,7 @@ def test_other_cells_never_depend_on_exercise_cells(path):
     """What an exercise cell binds is either unused by the rest of the notebook or bound there too,
     so a student who skips (or breaks) an exercise still runs every other cell."""
     nb = nbformat.read(path, as_version=4)
-    ex_cells = {i for e in X.list_exercises(nb) for i in (e["prompt"], e["solution"], e["check"])}
+    ex_cells = {e[r] for e in X.list_exercises(nb) for r in X.ROLES if e[r] is not None}
     code = [(i, c.source) for i, c in enumerate(nb.cells) if c.cell_type == "code"]
     bound_by_exercises = set().union(*(_top_level_bindings(s) for i, s in code if i in ex_cells))
     others = [s for i, s in code if i not in ex_cells]
@@ -214,11 +236,12 @@ def test_other_cells_never_depend_on_exercise_cells(path):
 def test_committed_solutions_pass_their_checks(path, capsys):
     """Each committed solution, run on its own (no kernel), passes its checker."""
     nb = nbformat.read(path, as_version=4)
-    for e in X.list_exercises(nb):
+    for e in (e for e in X.list_exercises(nb) if e["kind"] == "auto"):
         ns: dict = {}
         exec(nb.cells[e["solution"]].source, ns)
-        exec(nb.cells[e["check"]].source, ns)
-        assert "✓ passed" in capsys.readouterr().out
+        exec(nb.cells[e["check"]].source, ns)                   # the visible and the hidden cases
+        out = capsys.readouterr().out
+        assert out.count("✓ passed") == 2 and "hidden cases" in out
         stripped, _ = X.replace_solution_regions(nb.cells[e["solution"]].source)
         ns = {}
         exec(stripped, ns)
@@ -234,7 +257,7 @@ def _all_exercise_cells(paths, stripped: bool):
         if stripped:
             src, _ = X.strip_notebook(src, p)
         for e in X.list_exercises(src):
-            nb.cells.extend(src.cells[e[r]] for r in X.ROLES)
+            nb.cells.extend(src.cells[e[r]] for r in X.ROLES if e[r] is not None)
     return nb
 
 
@@ -243,13 +266,13 @@ def test_stripped_exercises_fail_their_checks_in_a_kernel(tmp_path):
     no solution cell raises (stripped functions are still defined); with the solutions all pass."""
     stripped = X.execute_notebook(_all_exercise_cells(WITH_EXERCISES, True), tmp_path, timeout=300)
     rep = X.grade_executed(stripped, "stripped")
-    assert rep.exercises and not rep.other_errors
-    for e in rep.exercises:
+    assert rep.exercises and not rep.other_errors and rep.points == 0
+    for e in (e for e in rep.exercises if e.kind == "auto"):
         assert e.status == "not attempted", (e.id, e.status, e.message)
         assert "NotImplementedError" in e.message
     solved = X.execute_notebook(_all_exercise_cells(WITH_EXERCISES, False), tmp_path, timeout=300)
     rep = X.grade_executed(solved, "solved")
-    assert rep.ok, rep.format()
+    assert rep.ok and rep.points == rep.max_points > 0, rep.format()
     assert len(rep.exercises) == sum(len(X.list_exercises(nbformat.read(p, as_version=4))) for p in WITH_EXERCISES)
 
 
@@ -262,7 +285,8 @@ def test_stripped_notebook_runs_except_its_exercises(path, tmp_path):
     X.strip([path], tmp_path)
     rep = X.check_notebook(tmp_path / path.name, timeout=600)
     assert rep.other_errors == [], rep.format()
-    assert [e.status for e in rep.exercises] == ["not attempted"] * len(X.list_exercises(nbformat.read(path, as_version=4)))
+    auto = [e for e in X.list_exercises(nbformat.read(path, as_version=4)) if e["kind"] == "auto"]
+    assert [e.status for e in rep.exercises if e.kind == "auto"] == ["not attempted"] * len(auto)
 
 
 def test_check_cli_reports_each_exercise(tmp_path, capsys):
@@ -280,7 +304,7 @@ def test_check_cli_reports_each_exercise(tmp_path, capsys):
                 + [_code("after = 1 + 1")])
     path = tmp_path / "nb.ipynb"
     nbformat.write(nb, path)
-    rc = X.main(["check", str(path), "--timeout", "120", "--json", str(tmp_path / "r.json"),
+    rc = X.main(["check", str(path), "--full", "--timeout", "120", "--json", str(tmp_path / "r.json"),
                  "--output", str(tmp_path / "done.ipynb")])
     out = capsys.readouterr().out
     assert rc == 1
@@ -295,8 +319,10 @@ def test_check_cli_reports_each_exercise(tmp_path, capsys):
     # only the good exercise: exit code 0
     nb.cells = nb.cells[:4]
     nbformat.write(nb, path)
-    assert X.main(["check", str(path), "--preset", "tiny"]) == 0
+    assert X.main(["check", str(path), "--full", "--preset", "tiny"]) == 0
     assert "1 of 1 exercises passed" in capsys.readouterr().out
+    with pytest.raises(ConfigError, match="--full"):
+        X.main(["check", str(path), "--output", str(tmp_path / "x.ipynb")])
 
 
 # ============================================================================ the checkers
@@ -392,7 +418,7 @@ def test_iss_reference_matches_open3d():
     from mmn.keypoints import IssConfig, iss_keypoints
 
     for seed, r_sal, r_nm in ((0, 0.5, 0.3), (2, 1.0, 0.5)):
-        pts = X._test_cloud(seed, 600)
+        pts = _test_cloud(seed, 600)
         l3 = X.iss_third_eigenvalues(pts, r_sal)
         mine = X.iss_non_max(pts, l3, r_nm)
         kp = iss_keypoints(pts, IssConfig(salient_radius=r_sal, non_max_radius=r_nm))
@@ -509,4 +535,204 @@ def test_precision_by_class_checker(capsys):
 
 def test_every_checker_is_listed():
     assert all(callable(c) and c.__name__ == f"check_{k}" for k, c in X.CHECKERS.items())
-    assert len(X.CHECKERS) == 11
+    assert len(X.CHECKERS) == 16
+
+
+# ====================================================================== hidden cases and grading
+def _reference_wrappers():
+    """For every checker, a student's function that only calls the kit's own implementation."""
+    from mmn.classes import NAMES, UNKNOWN  # noqa: F401  (names the wrappers may use)
+    from mmn.lidar_map import cut_submaps
+    from mmn.robotcar import CameraModel, InsTable
+    from mmn.failures.rules import min_inlier_ratio  # noqa: F401
+
+    def submap_ids(xyz, length, min_last):
+        ts = np.arange(len(xyz), dtype=np.int64) * 20000 + 1_400_000_000_000_000
+        ins = InsTable(None, ts, np.c_[xyz, np.zeros((len(xyz), 3))])
+        ids = np.full(len(xyz), -1)
+        for k, (t0, t1, _) in enumerate(cut_submaps(ins, int(ts[0]), int(ts[-1]), length, min_last)):
+            ids[(ts >= t0) & (ts < t1)] = k
+        return ids
+
+    def project(p, K, size):
+        return CameraModel("w", K[0, 0], K[1, 1], K[0, 2], K[1, 2]).project(p, size)
+
+    def match_tracks(proj, sift, radius, min_views):
+        F, M = proj.shape[:2]
+        match = np.full((F, M), -1)
+        for f in range(F):
+            ok = np.isfinite(proj[f, :, 0])
+            match[f, ok] = mining.nearest_within(proj[f, ok], sift[f], radius)[0]
+        fr, kp = np.nonzero(match >= 0)
+        return match, mining.count_views(kp, fr, M) >= min_views
+
+    return {
+        "se3_from_xyzrpy": geometry.se3_from_xyzrpy, "project_points": project, "submap_ids": submap_ids,
+        "iss_saliency": X.iss_third_eigenvalues, "iss_non_max": X.iss_non_max, "match_tracks": match_tracks,
+        "greedy_suppression": mining.greedy_suppression,
+        "soft_margin_triplet_loss": lambda p, a, b, alpha=5.0: network.triplet_loss(p, a, b, alpha)[0],
+        "pointnet_global_feature": X.pointnet_global_feature, "recall_at_k": retrieval.recall_at_k,
+        "chance_recall": retrieval.chance_recall_at_k,
+        "pose_errors": lambda a, b: (localize.translation_error(a, b), localize.rotation_error_deg(a, b)),
+        "ransac_iterations": localize.ransac_iterations_needed,
+        "inliers": lambda T, uv, xyz, K, thr: localize.reprojection_residuals(T, uv, xyz, K) <= thr,
+        "precision_by_class": X.precision_by_class, "min_inlier_share": X.min_inlier_share,
+    }
+
+
+@pytest.mark.parametrize("name", sorted(X.CHECKERS))
+def test_a_wrapper_of_the_kits_function_passes_the_visible_cases_and_fails_the_hidden_ones(name, capsys):
+    """The notebook's visible check cannot tell a wrapper around the kit's implementation from a
+    real answer; the hidden cases (with the kit's functions disabled) can, and the kit's functions
+    work again afterwards."""
+    check, wrapper = X.CHECKERS[name], _reference_wrappers()[name]
+    check(wrapper)
+    assert "✓ passed" in capsys.readouterr().out
+    with pytest.raises(X.ReferenceCalled, match="write it yourself"):
+        check(wrapper, hidden=True)
+    check(wrapper)                                               # restored
+    assert "✓ passed" in capsys.readouterr().out
+
+
+def test_hidden_cases_follow_the_grading_seed(monkeypatch, capsys):
+    """The hidden cases are drawn from $MMN_GRADING_SEED: the same seed gives the same cases, another
+    seed others, and a right answer passes them all; a bad seed is a clear error."""
+    seen = []
+
+    def recording(x):
+        seen.append(np.asarray(x).copy())
+        return geometry.se3_from_xyzrpy(np.asarray(x))
+
+    def right(x):
+        x = np.asarray(x, float)
+        T = np.eye(4)
+        T[:3, :3] = geometry.rotation_from_axis_angle([0, 0, x[5]]) @ \
+            geometry.rotation_from_axis_angle([0, x[4], 0]) @ geometry.rotation_from_axis_angle([x[3], 0, 0])
+        T[:3, 3] = x[:3]
+        return T
+
+    def cases(seed):
+        seen.clear()
+        monkeypatch.setenv(X.GRADING_SEED_ENV, str(seed))
+        X.check_se3_from_xyzrpy(recording)                   # the visible run never changes
+        visible = [s.copy() for s in seen]
+        X.check_se3_from_xyzrpy(right, hidden=True)
+        seen.clear()
+        with pytest.raises(X.ReferenceCalled):
+            X.check_se3_from_xyzrpy(recording, hidden=True)
+        return visible
+    assert all(np.array_equal(a, b) for a, b in zip(cases(1), cases(2)))
+    for seed in (3, 4):
+        X.check_se3_from_xyzrpy(right, hidden=True)
+    monkeypatch.setenv(X.GRADING_SEED_ENV, "7")
+    rng_a = X.case_rng(6)
+    assert X.case_rng(6).random() == rng_a.random()           # outside a hidden run: the visible stream
+    monkeypatch.setenv(X.GRADING_SEED_ENV, "seven")
+    with pytest.raises(X.ExerciseFailed, match=X.GRADING_SEED_ENV):
+        X.check_se3_from_xyzrpy(right, hidden=True)
+    capsys.readouterr()
+
+
+def test_hidden_random_cases_differ_with_the_seed(monkeypatch):
+    """The random cases of a hidden run are the grading seed's, not the notebook's."""
+    inputs = {}
+    for seed in ("1", "2"):
+        monkeypatch.setenv(X.GRADING_SEED_ENV, seed)
+        got = []
+
+        def spy(w, s, c):
+            got.append((w, s, c))
+            return localize.ransac_iterations_needed(w, s, c)
+        with pytest.raises(X.ReferenceCalled):
+            X.check_ransac_iterations(lambda w, s, c: spy(w, s, c), hidden=True)
+        got.clear()
+        X.check_ransac_iterations(lambda w, s, c: (got.append((w, s, c)), _iterations(w, s, c))[1], hidden=True)
+        inputs[seed] = got
+    visible = []
+    X.check_ransac_iterations(lambda w, s, c: (visible.append((w, s, c)), _iterations(w, s, c))[1])
+    assert inputs["1"] != inputs["2"] and inputs["1"] != visible
+    assert inputs["1"][:5] == visible[:5]                     # the named cases are the same
+
+
+def _iterations(w, s, c):
+    p = w ** s
+    return float("inf") if p == 0 else 1.0 if p == 1 else np.log(1 - c) / np.log1p(-p)
+
+
+def test_new_checkers_name_the_common_mistakes(capsys):
+    # PointNet: mean instead of max, no batch axis
+    def mean_pool(x, W1, b1, W2, b2):
+        return np.maximum(np.maximum(x @ W1 + b1, 0) @ W2 + b2, 0).mean(axis=1)
+    _fails(X.check_pointnet_global_feature, mean_pool, "MAXIMUM")
+
+    def pooled_over_batch(x, W1, b1, W2, b2):
+        return np.maximum(np.maximum(x @ W1 + b1, 0) @ W2 + b2, 0).max(axis=0)
+    _fails(X.check_pointnet_global_feature, pooled_over_batch, "axis 1")
+    # chance recall: k over the mean size; no cap at 1
+    _fails(X.check_chance_recall, lambda m, ks: {k: float(k / np.mean(m)) for k in ks}, "per-query")
+    # RANSAC iterations: w instead of w**s; rounding up accepted
+    _fails(X.check_ransac_iterations,
+           lambda w, s, c: float("inf") if w == 0 else 1.0 if w == 1 else np.log(1 - c) / np.log(1 - w), "w ** sample_size")
+    X.check_ransac_iterations(lambda w, s, c: float(np.ceil(_iterations(w, s, c))))
+    assert "✓ passed" in capsys.readouterr().out
+    # inliers: the inverse pose; points behind the camera
+    def inverted(T, uv, xyz, K, thr):
+        return localize.reprojection_residuals(np.linalg.inv(T), uv, xyz, K) <= thr
+    _fails(X.check_inliers, inverted, "do not invert")
+
+    def no_depth_test(T, uv, xyz, K, thr):
+        q = xyz @ T[:3, :3].T + T[:3, 3]
+        return np.linalg.norm(q[:, :2] / q[:, 2:3] * K[0, 0] + K[:2, 2] - uv, axis=1) <= thr
+    _fails(X.check_inliers, no_depth_test, "behind the camera")
+    # the smallest inlier share: the sample share instead of the point share
+    _fails(X.check_min_inlier_share, lambda n, s, c: 1 - (1 - c) ** (1 / n), "w ** sample_size")
+
+
+def test_fast_grading_of_a_class_into_a_gradebook(tmp_path, capsys):
+    """``exercises grade``: a solved, a blank and a wrapping submission of two notebooks, graded from
+    their exercise cells against the kit's check cells (hidden cases included, as nbgrader restores
+    them); the gradebook has one row per student, notebook and exercise."""
+    import csv
+
+    names = ["05_retrieval.ipynb", "07_failure_analysis.ipynb"]
+    subs = tmp_path / "submitted"
+    for student in ("ann", "bob", "cy"):
+        (subs / student / "week5").mkdir(parents=True)
+    X.strip([NOTEBOOKS / n for n in names], subs / "bob" / "week5")
+    for n in names:
+        nb = nbformat.read(NOTEBOOKS / n, as_version=4)
+        nbformat.write(nb, subs / "ann" / "week5" / n)
+        # cy wraps the kit's recall@K, edits the visible check away and answers nothing in 07
+        cy = X.strip_notebook(nb, n)[0] if n.startswith("07") else nb
+        for c in cy.cells:
+            if c.metadata.get("mmn") == {"exercise": "ex05-recall", "role": "solution"}:
+                c.source = ("from mmn.retrieval import recall_at_k\n\n\ndef my_recall_at_k(query, database, true_index, ks=(1, 5)):\n"
+                            "    return recall_at_k(query, database, true_index, ks)")
+            if c.metadata.get("mmn", {}).get("role") == "check":
+                c.source = "pass"
+        nbformat.write(cy, subs / "cy" / "week5" / n)
+    assert X.main(["grade", str(subs), "--out", str(tmp_path / "book"), "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    rows = list(csv.DictReader(open(tmp_path / "book.csv")))
+    assert json.loads((tmp_path / "book.json").read_text()) == [
+        {**r, "points": (float(r["points"]) if r["points"] != "" else ""), "max_points": float(r["max_points"])} for r in rows]
+    assert set(rows[0]) == set(X.GRADEBOOK_COLUMNS)
+    auto = {(r["student"], r["exercise"]): r for r in rows if r["kind"] == "auto"}
+    expected = [e for n in names for e in X.list_exercises(nbformat.read(NOTEBOOKS / n, as_version=4))]
+    assert len(rows) == 3 * len(expected)
+    for e in (e for e in expected if e["kind"] == "auto"):
+        assert float(auto[("ann", e["id"])]["points"]) == e["points"] > 0
+        assert float(auto[("bob", e["id"])]["points"]) == 0 and auto[("bob", e["id"])]["status"] == "not attempted"
+    assert auto[("cy", "ex05-recall")]["status"] == "failed" and "yourself" in auto[("cy", "ex05-recall")]["message"]
+    assert float(auto[("cy", "ex05-chance")]["points"]) == 1        # the kit's check cell ran, not cy's
+    manual = [r for r in rows if r["kind"] == "manual"]
+    assert manual and all(r["points"] == "" and r["status"] == "manual" for r in manual)
+    assert "ann:" in out and "bob: 0 of" in out
+
+    # one notebook, fast: the stripped copy fails (exit 1), each exercise 'not attempted'
+    rc = X.main(["check", str(subs / "bob" / "week5" / names[0]), "--json", str(tmp_path / "r.json")])
+    assert rc == 1
+    rep = json.loads((tmp_path / "r.json").read_text())[0]
+    assert rep["mode"] == "fast" and rep["points"] == 0 and rep["max_points"] > 0
+    with pytest.raises(MissingFileError, match="does not exist"):
+        X.grade_folder(tmp_path / "nothing")
