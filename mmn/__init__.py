@@ -12,7 +12,7 @@ data          robotcar, scene, world, world_comparison, sources, inputs, lidar_m
 mining        keypoints, mining, dataset
 model         precision, network, checkpoint, synthetic_triplets
 cores         retrieval, pose_voting, localize
-drivers       train, evaluation, calibration, failures, exercises
+drivers       train, evaluation, calibration, data_scaling, failures, exercises
 top           demo, cli
 ============  ======================================================================================
 
@@ -36,7 +36,8 @@ What each holds, and its notebook:
   ``localize`` PnP + RANSAC, the protocols, pose errors, the SIFT-map baseline (06).
 * ``train`` training (04); ``evaluation`` the evaluation loop, results and the D study (05, 06);
   ``calibration`` the vote estimator's match likelihoods, the checkpoint's and the SIFT map's
-  (06); ``failures`` failure analysis (07); ``exercises`` the notebooks' exercises.
+  (06); ``data_scaling`` the data-scaling study of the descriptor (04); ``failures`` failure
+  analysis (07); ``exercises`` the notebooks' exercises.
 * ``demo`` the whole pipeline on one world; ``cli`` ``python -m mmn <stage>``.
 
 Subpackages (``scene``, ``world``, ``dataset``, ``localize``, ``failures``) are one entry of the

@@ -2,9 +2,9 @@
 hidden cases (which a wrapper around the kit's implementation fails), fast grading and gradebooks,
 and that stripped notebooks fail exactly their checks while everything else still runs.
 
-Cost: the checker tests are pure Python (seconds). Two small kernels run the exercise cells of every
-notebook at once (stripped, then with the solutions); fast grading runs a kernel per notebook for two
-notebooks and two students; one stripped notebook (the cheapest) runs end to end through
+Cost: the checker tests are pure Python (seconds). Fast grading runs a kernel per submission (one
+notebook, three students; every notebook's solved and blank copies go through nbgrader's own
+autograde in tests/test_nbgrader.py); one stripped notebook (the cheapest) runs end to end through
 ``check_notebook`` on the tiny preset. The other notebooks' non-exercise cells are
 byte-identical to the committed ones, which nbval already executes, and a static check proves they
 never read a name an exercise cell binds; ``MMN_TEST_STRIPPED=all`` executes every stripped notebook.
@@ -247,33 +247,6 @@ def test_committed_solutions_pass_their_checks(path, capsys):
         exec(stripped, ns)
         with pytest.raises(X.NotAttempted, match="NotImplementedError"):
             exec(nb.cells[e["check"]].source, ns)
-
-
-def _all_exercise_cells(paths, stripped: bool):
-    nb = nbformat.v4.new_notebook()
-    nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
-    for p in paths:
-        src = nbformat.read(p, as_version=4)
-        if stripped:
-            src, _ = X.strip_notebook(src, p)
-        for e in X.list_exercises(src):
-            nb.cells.extend(src.cells[e[r]] for r in X.ROLES if e[r] is not None)
-    return nb
-
-
-def test_stripped_exercises_fail_their_checks_in_a_kernel(tmp_path):
-    """One kernel runs every notebook's stripped exercise cells: each check reports 'not attempted',
-    no solution cell raises (stripped functions are still defined); with the solutions all pass."""
-    stripped = X.execute_notebook(_all_exercise_cells(WITH_EXERCISES, True), tmp_path, timeout=300)
-    rep = X.grade_executed(stripped, "stripped")
-    assert rep.exercises and not rep.other_errors and rep.points == 0
-    for e in (e for e in rep.exercises if e.kind == "auto"):
-        assert e.status == "not attempted", (e.id, e.status, e.message)
-        assert "NotImplementedError" in e.message
-    solved = X.execute_notebook(_all_exercise_cells(WITH_EXERCISES, False), tmp_path, timeout=300)
-    rep = X.grade_executed(solved, "solved")
-    assert rep.ok and rep.points == rep.max_points > 0, rep.format()
-    assert len(rep.exercises) == sum(len(X.list_exercises(nbformat.read(p, as_version=4))) for p in WITH_EXERCISES)
 
 
 @pytest.mark.slow
@@ -541,10 +514,8 @@ def test_every_checker_is_listed():
 # ====================================================================== hidden cases and grading
 def _reference_wrappers():
     """For every checker, a student's function that only calls the kit's own implementation."""
-    from mmn.classes import NAMES, UNKNOWN  # noqa: F401  (names the wrappers may use)
     from mmn.lidar_map import cut_submaps
     from mmn.robotcar import CameraModel, InsTable
-    from mmn.failures.rules import min_inlier_ratio  # noqa: F401
 
     def submap_ids(xyz, length, min_last):
         ts = np.arange(len(xyz), dtype=np.int64) * 20000 + 1_400_000_000_000_000
@@ -694,7 +665,7 @@ def test_fast_grading_of_a_class_into_a_gradebook(tmp_path, capsys):
     them); the gradebook has one row per student, notebook and exercise."""
     import csv
 
-    names = ["05_retrieval.ipynb", "07_failure_analysis.ipynb"]
+    names = ["05_retrieval.ipynb"]             # every notebook: tests/test_nbgrader.py (nbgrader's autograde)
     subs = tmp_path / "submitted"
     for student in ("ann", "bob", "cy"):
         (subs / student / "week5").mkdir(parents=True)
@@ -702,8 +673,8 @@ def test_fast_grading_of_a_class_into_a_gradebook(tmp_path, capsys):
     for n in names:
         nb = nbformat.read(NOTEBOOKS / n, as_version=4)
         nbformat.write(nb, subs / "ann" / "week5" / n)
-        # cy wraps the kit's recall@K, edits the visible check away and answers nothing in 07
-        cy = X.strip_notebook(nb, n)[0] if n.startswith("07") else nb
+        # cy wraps the kit's recall@K and edits the check cells away
+        cy = nb
         for c in cy.cells:
             if c.metadata.get("mmn") == {"exercise": "ex05-recall", "role": "solution"}:
                 c.source = ("from mmn.retrieval import recall_at_k\n\n\ndef my_recall_at_k(query, database, true_index, ks=(1, 5)):\n"
@@ -736,3 +707,14 @@ def test_fast_grading_of_a_class_into_a_gradebook(tmp_path, capsys):
     assert rep["mode"] == "fast" and rep["points"] == 0 and rep["max_points"] > 0
     with pytest.raises(MissingFileError, match="does not exist"):
         X.grade_folder(tmp_path / "nothing")
+
+
+@pytest.mark.parametrize("path", NOTEBOOK_PATHS, ids=lambda p: p.stem)
+def test_no_saved_widget_state_is_committed(path):
+    """A widget's saved state is the instructor's last session (hundreds of KB, stale on first
+    open): committed notebooks carry none, and student copies drop it too."""
+    nb = nbformat.read(path, as_version=4)
+    assert "widgets" not in nb.metadata
+    nb.metadata["widgets"] = {"application/vnd.jupyter.widget-state+json": {"state": {}}}
+    if X.list_exercises(nb):
+        assert "widgets" not in X.strip_notebook(nb, path)[0].metadata

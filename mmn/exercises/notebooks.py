@@ -99,7 +99,8 @@ def replace_solution_regions(source: str, code: bool = True, where: str = "") ->
 def strip_notebook(nb, path: str | os.PathLike = "notebook"):
     """A student copy of a notebook (``nbformat.NotebookNode``; the input is not modified) and the
     number of cells changed. Metadata is kept (nbgrader's included); when anything was replaced,
-    every output and execution count is cleared (the outputs would show the solutions' results)."""
+    every output and execution count is cleared (the outputs would show the solutions' results),
+    and so is the notebook's saved widget state."""
     nb = copy.deepcopy(nb)
     changed = 0
     for i, cell in enumerate(nb.cells):
@@ -116,6 +117,7 @@ def strip_notebook(nb, path: str | os.PathLike = "notebook"):
                 cell.outputs = []
                 cell.execution_count = None
                 cell.get("metadata", {}).pop("execution", None)
+        nb.metadata.pop("widgets", None)      # the saved widget state of the instructor's run
     return nb, changed
 
 
