@@ -718,3 +718,11 @@ def test_no_saved_widget_state_is_committed(path):
     nb.metadata["widgets"] = {"application/vnd.jupyter.widget-state+json": {"state": {}}}
     if X.list_exercises(nb):
         assert "widgets" not in X.strip_notebook(nb, path)[0].metadata
+
+
+@pytest.mark.parametrize("path", NOTEBOOK_PATHS, ids=lambda p: p.stem)
+def test_every_cell_with_outputs_has_run(path):
+    """nbval refuses a cell that has outputs but no execution count ("unrun reference cell")."""
+    nb = nbformat.read(path, as_version=4)
+    unrun = [i for i, c in enumerate(nb.cells) if c.cell_type == "code" and c.outputs and c.execution_count is None]
+    assert not unrun, f"cells {unrun} have outputs but no execution count"

@@ -4,8 +4,8 @@ a blank copy none, with the points the kit declares.
 
 Cost: ``generate_assignment`` does not execute notebooks (seconds). ``autograde`` executes every cell
 of a submission, so it grades the exercises alone (``python -m mmn exercises extract``, the
-assignment a course that grades with nbgrader hands out beside the full notebooks): a kernel per
-notebook and student, about a minute for the seven notebooks and two students.
+assignment a course that grades with nbgrader hands out beside the full notebooks), all seven
+notebooks' exercises in one notebook: one kernel per student.
 """
 
 from __future__ import annotations
@@ -67,29 +67,33 @@ def test_generate_assignment_and_autograde(tmp_path):
         assert [c.source for c in theirs.cells] == [c.source for c in ours.cells], p.name
         assert not any(X.BEGIN_HIDDEN in c.source or "BEGIN SOLUTION" in c.source for c in theirs.cells)
 
-    # 2. the exercises alone, autograded: a solved and a blank submission
-    X.extract(PATHS, course / "source" / "exercises")
+    # 2. the exercises alone, autograded: a solved and a blank submission. The seven notebooks'
+    # exercises go into one notebook (their grade_ids are unique across notebooks), so autograde
+    # starts one kernel per student instead of seven.
+    X.extract(PATHS, tmp_path / "extracted")
+    combined = nbformat.read(tmp_path / "extracted" / PATHS[0].name, as_version=4)
+    combined.cells = [c for p in PATHS for c in nbformat.read(tmp_path / "extracted" / p.name, as_version=4).cells]
+    (course / "source" / "exercises").mkdir(parents=True)
+    nbformat.write(combined, course / "source" / "exercises" / "exercises.ipynb")
     _nbgrader(course, "generate_assignment", "exercises")
     for student in ("solved", "blank"):
         (course / "submitted" / student / "exercises").mkdir(parents=True)
-    for p in PATHS:
-        release = nbformat.read(course / "release" / "exercises" / p.name, as_version=4)
-        source = nbformat.read(course / "source" / "exercises" / p.name, as_version=4)
-        nbformat.write(release, course / "submitted" / "blank" / "exercises" / p.name)
-        nbformat.write(_solved_from_release(release, source), course / "submitted" / "solved" / "exercises" / p.name)
+    release = nbformat.read(course / "release" / "exercises" / "exercises.ipynb", as_version=4)
+    nbformat.write(release, course / "submitted" / "blank" / "exercises" / "exercises.ipynb")
+    nbformat.write(_solved_from_release(release, combined), course / "submitted" / "solved" / "exercises" / "exercises.ipynb")
     _nbgrader(course, "autograde", "exercises")
 
-    declared = {p.stem: sum(e["points"] for e in X.list_exercises(nbformat.read(p, as_version=4)) if e["kind"] == "auto")
-                for p in PATHS}
-    written = {p.stem: sum(e["points"] for e in X.list_exercises(nbformat.read(p, as_version=4)) if e["kind"] == "manual")
-               for p in PATHS}
+    exercises = [e for p in PATHS for e in X.list_exercises(nbformat.read(p, as_version=4))]
+    auto = {e["id"]: e["points"] for e in exercises if e["kind"] == "auto"}
+    written = {e["id"]: e["points"] for e in exercises if e["kind"] == "manual"}
+    assert len(auto) >= 2 * len(PATHS) and len(written) >= len(PATHS)
     with Gradebook(f"sqlite:///{course / 'gradebook.db'}") as gb:
-        solved = {nb.name: nb for nb in gb.find_submission("exercises", "solved").notebooks}
-        blank = {nb.name: nb for nb in gb.find_submission("exercises", "blank").notebooks}
-        assert set(solved) == set(blank) == set(declared)
-        for name, points in declared.items():
-            assert points > 0 and written[name] > 0
-            assert solved[name].max_code_score == points and solved[name].code_score == points, name
-            assert blank[name].code_score == 0, name
-            assert solved[name].max_written_score == written[name]     # for a person to grade
-            assert solved[name].needs_manual_grade                      # the written answers
+        solved = gb.find_submission_notebook("exercises", "exercises", "solved")
+        blank = gb.find_submission_notebook("exercises", "exercises", "blank")
+        assert solved.max_code_score == sum(auto.values()) == solved.code_score
+        assert blank.code_score == 0
+        assert solved.max_written_score == sum(written.values()) and solved.needs_manual_grade
+        for grade_id, points in auto.items():                   # every check cell, one by one
+            s_grade = gb.find_grade(f"{grade_id}-check", "exercises", "exercises", "solved")
+            b_grade = gb.find_grade(f"{grade_id}-check", "exercises", "exercises", "blank")
+            assert s_grade.max_score == points == s_grade.score and b_grade.score == 0, grade_id

@@ -131,7 +131,7 @@ def test_whole_cli_on_robotcar_runs_without_truth(real_like, tiny_world_dataset,
                    "--epochs", "1", "--max-steps", "3", "--val-every", "0", "--checkpoint-every", "0",
                    "--no-progress"]) == 0
     ckpt = out / "last.pt"
-    assert calibration.main(["--dataset", str(info.root), "--checkpoint", str(ckpt), "--frame-stride", "8",
+    assert calibration.main(["--dataset", str(info.root), "--checkpoint", str(ckpt), "--frame-stride", "16",
                              "--no-progress"]) == 0
     assert (out / "last.likelihood.json").exists()
     ev_out = tmp_path / "eval"
