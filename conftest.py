@@ -1,6 +1,9 @@
-"""Repository-wide pytest setup: the test suite (and every notebook it runs) uses the tiny preset."""
+"""Repository-wide pytest setup: the test suite (and every notebook it runs) uses the tiny preset;
+the suite runs in parallel processes (pytest-xdist, one per core, a test file or notebook per
+process at a time), after the controller has built the shared tiny world and dataset once."""
 
 import os
+import warnings
 
 # Notebooks read MMN_PRESET to pick their world; kernels started by nbval inherit this environment.
 os.environ.setdefault("MMN_PRESET", "tiny")
@@ -26,3 +29,17 @@ def pytest_sessionfinish(session, exitstatus):
               "optional capability is missing on purpose):\n  " + "\n  ".join(_skipped))
         if session.exitstatus == 0:
             session.exitstatus = 1
+
+
+def pytest_sessionstart(session):
+    """Under xdist, build what every worker reads (the tiny world and its dataset) once, here in the
+    controller, before the workers start: two workers must not generate the same folder."""
+    config = session.config
+    if hasattr(config, "workerinput") or not getattr(config.option, "numprocesses", None):
+        return
+    from mmn import dataset as D, world as W
+    from mmn.errors import MMNWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", MMNWarning)
+        D.ensure_dataset(W.ensure_world("tiny", seed=0))

@@ -6,8 +6,12 @@ training data at one budget, to say which lever limits it.
         --figure data/studies/data_scaling.png --json data/studies/data_scaling.json
     python benchmarks/study_data_scaling.py ... --table-only      # print what is done, train nothing
 
-It prints one row per arm: places, traversals, pairs, volumes, steps, validation recall@1/@5 and
-held-out recall@1/@5/@10 with the median rank; see ``mmn.data_scaling`` for the protocol.
+It prints one row per arm: places, traversals, D, pairs, volumes, steps, validation recall@1/@5 and
+held-out recall@1/@5/@10 with the median rank; see ``mmn.data_scaling`` for the protocol. The
+``dim-64`` and ``dim-256`` arms train the full set at another descriptor size (the paper's Table II;
+notebook 05 shows them beside the ``all`` arm's D = 128):
+
+    python benchmarks/study_data_scaling.py --dataset ... --out ... --steps 800 --arms dim-64 dim-256
 """
 
 import sys

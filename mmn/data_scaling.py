@@ -41,12 +41,14 @@ from .retrieval import embed_test_data, recall_curve
 from .train import TrainConfig, train
 from .utils import read_json, write_json_atomic
 
-#: (name, share of places, traversals kept); the full set first: it is the reference.
-ARMS = (("all", None, None), ("places-1/4", 0.25, None), ("places-1/2", 0.5, None),
-        ("traversals-2", None, 2))
+#: (name, share of places, traversals kept, descriptor size D or None for the preset's); the full set
+#: first: it is the reference (the cpu preset's D = 128). The ``dim-`` arms train the full set at
+#: another D: the paper's Table II, at the study's budget (notebook 05 shows them).
+ARMS = (("all", None, None, None), ("places-1/4", 0.25, None, None), ("places-1/2", 0.5, None, None),
+        ("traversals-2", None, 2, None), ("dim-64", None, None, 64), ("dim-256", None, None, 256))
 
 
-def run_arm(name, places, traversals, args) -> dict:
+def run_arm(name, places, traversals, args, descriptor_dim=None) -> dict:
     out = Path(args.out) / name.replace("/", "of")           # places-1/4 -> places-1of4
     done = out / f"heldout-{args.steps}.json"
     if done.exists():
@@ -59,7 +61,7 @@ def run_arm(name, places, traversals, args) -> dict:
     config = TrainConfig(data=str(args.dataset), out=str(out), preset="cpu", seed=args.seed,
                          all_negatives=True, epochs=epochs, epoch_size=args.epoch_size,
                          batch_size=args.batch_size, train_places=places, train_traversals=traversals,
-                         resume=(out / "last.pt").exists(), num_workers=args.num_workers,
+                         descriptor_dim=descriptor_dim, resume=(out / "last.pt").exists(), num_workers=args.num_workers,
                          progress=not args.no_progress)
     result = train(config, command=config.command_line())
     best = result.metrics.get("best") or {}
@@ -68,6 +70,7 @@ def run_arm(name, places, traversals, args) -> dict:
                                          show_progress=not args.no_progress))
     record = {
         "arm": name, "train_places": places, "train_traversals": traversals,
+        "descriptor_dim": int(model.config.descriptor_dim),
         "units": len(units), "pairs": int(sum(e["pairs"] for e in units)),
         "volumes": int(sum(e["volumes"] for e in units)),
         "places": int(len(set(_unit_place_ids(info, units)))),
@@ -95,12 +98,12 @@ def _unit_place_ids(info, units):
 
 def print_table(records) -> None:
     """Print the study's table (one row per arm)."""
-    print(f"{'arm':<14}{'places':>7}{'trav':>5}{'pairs':>7}{'volumes':>8}{'steps':>6}  "
+    print(f"{'arm':<14}{'places':>7}{'trav':>5}{'D':>5}{'pairs':>7}{'volumes':>8}{'steps':>6}  "
           f"{'val r@1':>7}{'val r@5':>8}  {'held r@1':>8}{'held r@5':>9}{'held r@10':>10}{'med rank':>9}")
     for r in records:
         h = r["heldout"]
         rec = dict(zip(h["ks"], h["recall"]))
-        print(f"{r['arm']:<14}{r['places']:>7}{r['traversals']:>5}{r['pairs']:>7}{r['volumes']:>8}"
+        print(f"{r['arm']:<14}{r['places']:>7}{r['traversals']:>5}{r.get('descriptor_dim') or 128:>5}{r['pairs']:>7}{r['volumes']:>8}"
               f"{r['steps']:>6}  {r['val_recall@1']:>7.3f}{r['val_recall@5']:>8.3f}  "
               f"{rec.get(1, float('nan')):>8.4f}{rec.get(5, float('nan')):>9.4f}"
               f"{rec.get(10, float('nan')):>10.4f}{h['median_rank']:>9.0f}")
@@ -109,6 +112,34 @@ def print_table(records) -> None:
         ch = dict(zip(h["ks"], h["chance"]))
         print(f"chance (held-out, ~{h['mean_volumes']:.0f} volumes per submap): r@1 {ch.get(1, float('nan')):.4f}, "
               f"r@5 {ch.get(5, float('nan')):.4f}; validation chance@5 {records[0]['val_chance@5']:.3f}")
+
+
+def dimension_rows(records) -> list[dict]:
+    """The study's rows that differ only in the descriptor size D (the ``all`` arm and the ``dim-``
+    arms), sorted by D: the paper's Table II at the study's budget. Records written before D was
+    recorded count as the cpu preset's D = 128."""
+    rows = [r for r in records if r["arm"] == "all" or r["arm"].startswith("dim-")]
+    return sorted(rows, key=lambda r: r.get("descriptor_dim") or 128)
+
+
+def format_dimension_rows(records, markdown: bool = True) -> str:
+    """:func:`dimension_rows` as a table: D, validation recall@1/@5, held-out recall@1/@5/@10,
+    median rank, with the held-out chance below it."""
+    rows = dimension_rows(records)
+    head = ["D", "steps", "val r@1", "val r@5", "held-out r@1", "held-out r@5", "held-out r@10", "median rank"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---:|" * len(head)] if markdown else ["  ".join(head)]
+    for r in rows:
+        rec = dict(zip(r["heldout"]["ks"], r["heldout"]["recall"]))
+        cells = [str(r.get("descriptor_dim") or 128), str(r["steps"]), f"{r['val_recall@1']:.3f}",
+                 f"{r['val_recall@5']:.3f}", f"{rec.get(1, float('nan')):.4f}", f"{rec.get(5, float('nan')):.4f}",
+                 f"{rec.get(10, float('nan')):.4f}", f"{r['heldout']['median_rank']:.0f}"]
+        lines.append("| " + " | ".join(cells) + " |" if markdown else "  ".join(cells))
+    if rows:
+        ch = dict(zip(rows[0]["heldout"]["ks"], rows[0]["heldout"]["chance"]))
+        lines.append("")
+        lines.append(f"chance: validation r@5 {rows[0]['val_chance@5']:.3f}; held-out r@1 {ch.get(1, float('nan')):.4f}, "
+                     f"r@5 {ch.get(5, float('nan')):.4f} (~{rows[0]['heldout']['mean_volumes']:.0f} volumes per submap)")
+    return "\n".join(lines)
 
 
 def load_study(path) -> dict:
@@ -184,9 +215,9 @@ def main(argv=None) -> int:
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     records = []
-    for name, places, traversals in ARMS:
+    for name, places, traversals, dim in ARMS:
         if name in args.arms:
-            r = run_arm(name, places, traversals, args)
+            r = run_arm(name, places, traversals, args, dim)
             if r:
                 records.append(r)
     print_table(records)

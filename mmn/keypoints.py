@@ -341,33 +341,44 @@ def gravity_aligned(points: np.ndarray, T_ned_submap: np.ndarray) -> np.ndarray:
 
 
 def plot_submap_keypoints(submap, kp: Keypoints3D, max_points: int = 30000, fig=None):
-    """A submap (coloured by true class) and its ISS keypoints (black), in a 3D and a top view."""
+    """A submap and its ISS keypoints, in a 3D and a top view: map points faint in the colour of
+    their true class, keypoints as larger markers in the class of the point they sit on (black
+    edges), with a legend of the classes present. Returns the figure."""
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
 
-    fig = fig or plt.figure(figsize=(14, 5.5))
+    fig = fig or plt.figure(figsize=(15, 6))
     pts = gravity_aligned(submap.points, submap.origin)
     kpts = gravity_aligned(kp.positions, submap.origin)
     step = max(1, len(pts) // max_points)
     p, lab = pts[::step], submap.labels[::step]
     col = classes.color_of(lab)
+    klab = submap.labels[kp.index] if len(kp) else np.zeros(0, np.uint8)
+    kcol = classes.color_of(klab)
     ax = fig.add_subplot(1, 2, 1, projection="3d")
-    ax.scatter(p[:, 0], p[:, 1], p[:, 2], s=0.3, c=col, alpha=0.5, depthshade=False)
-    ax.scatter(kpts[:, 0], kpts[:, 1], kpts[:, 2], s=4, c="k")
+    ax.scatter(p[:, 0], p[:, 1], p[:, 2], s=0.3, c=col, alpha=0.25, depthshade=False)
+    ax.scatter(kpts[:, 0], kpts[:, 1], kpts[:, 2], s=12, c=kcol, edgecolors="k", linewidths=0.4,
+               depthshade=False)
     ax.set_xlabel("east (m)")
     ax.set_ylabel("north (m)")
-    ax.set_zlabel("up (m)")
+    ax.set_zlabel("up (m)", labelpad=-2)
     ax.set_title(f"submap {submap.id}: {len(submap.points):,} points, {len(kp)} ISS keypoints")
     span = np.ptp(p, axis=0)
-    ax.set_box_aspect(np.maximum(span, 1e-3))
+    ax.set_box_aspect(np.maximum(span, 1e-3) * [1, 1, 2])    # heights drawn twice as tall, to be seen
     ax2 = fig.add_subplot(1, 2, 2)
     order = np.argsort(p[:, 2])                    # the highest points on top
-    ax2.scatter(p[order, 0], p[order, 1], s=0.3, c=col[order])
-    ax2.scatter(kpts[:, 0], kpts[:, 1], s=5, c="k", label="ISS keypoint")
+    ax2.scatter(p[order, 0], p[order, 1], s=0.3, c=col[order], alpha=0.3)
+    ax2.scatter(kpts[:, 0], kpts[:, 1], s=14, c=kcol, edgecolors="k", linewidths=0.4, zorder=3)
     ax2.set_aspect("equal")
     ax2.set_xlabel("east (m)")
     ax2.set_ylabel("north (m)")
-    ax2.set_title("top view (colours: true classes)")
-    ax2.legend(loc="upper right", markerscale=3)
+    ax2.set_title("top view: keypoints (ringed) in the class of their point")
+    present, counts = np.unique(klab, return_counts=True)
+    handles = [Line2D([], [], marker="o", ls="", mfc=classes.color_of(np.array([c]))[0], mec="k", ms=7,
+                      label=f"{'unknown' if c == classes.UNKNOWN else classes.NAMES[c]} ({n})")
+               for c, n in sorted(zip(present, counts), key=lambda t: -t[1])]
+    ax2.legend(handles=handles, title="class under the keypoint", loc="center left",
+               bbox_to_anchor=(1.02, 0.5), fontsize=9)
     fig.tight_layout()
     return fig
 

@@ -211,10 +211,10 @@ def _present(timestamps: np.ndarray, path_of, folder: Path, what: str) -> np.nda
     return timestamps[keep]
 
 
-def _load_scans(run: RobotCarRun, timestamps: np.ndarray, cfg: MapConfig, desc: str):
+def _load_scans(run: RobotCarRun, timestamps: np.ndarray, cfg: MapConfig):
     """Read scans -> points in the laser frame (P, 3), reflectance (P,), scan index (P,), beam (P,)."""
     pts, refl, scan_idx, keep_idx = [], [], [], []
-    for i, ts in enumerate(progress(timestamps, desc=desc, leave=False)):
+    for i, ts in enumerate(timestamps):      # one submap's scans: the submap bar is the stage's
         s = run.scan(ts)
         r = np.hypot(s[:, 0], s[:, 1])
         keep = (r >= cfg.min_range_m) & (r <= cfg.max_range_m)
@@ -399,13 +399,15 @@ def remove_ground(points: np.ndarray, up: np.ndarray, cfg: MapConfig, seed_key=0
 
 
 def build_map(run_dir, out_dir: str | os.PathLike | None = None,
-              config: MapConfig | None = None, overwrite: bool = False) -> LidarMap:
+              config: MapConfig | None = None, overwrite: bool = False,
+              show_progress: bool | None = None) -> LidarMap:
     """Build the submaps of one run and write them to ``out_dir`` (default ``<world>/maps/<run>``).
 
     ``run_dir`` is a run folder or a :class:`mmn.robotcar.RobotCarRun` (with its SDK folders, as a
     run source's ``run(name)`` gives it). Scans and images whose files are missing (a download
     without some chunks) are left out with a warning. Resumable: a finished map (``index.json``
     with the same configuration) is returned as is, and submap files already written are reused.
+    ``show_progress`` False: no bar (a caller with its own, one per stage); None: ``MMN_PROGRESS``.
     """
     cfg = config or MapConfig()
     run = run_dir if isinstance(run_dir, RobotCarRun) else RobotCarRun(run_dir)
@@ -445,7 +447,8 @@ def build_map(run_dir, out_dir: str | os.PathLike | None = None,
         raise DataFormatError("the run is too short for a single submap", run.path)
     entries = []
     ext = cfg.format
-    for k, (ts0, ts1, length) in enumerate(progress(ranges, desc=f"submaps {run.name}")):
+    for k, (ts0, ts1, length) in enumerate(progress(ranges, desc=f"submaps {run.name}",
+                                                    disable=True if show_progress is False else None)):
         sel = (lidar_ts >= ts0) & (lidar_ts < ts1)
         scan_ts = lidar_ts[sel]
         cam_in = {c: ts[(ts >= ts0) & (ts < ts1) & (ts >= t0) & (ts <= t1)] for c, ts in cams.items()}
@@ -466,7 +469,7 @@ def build_map(run_dir, out_dir: str | os.PathLike | None = None,
             entry["num_ground_points"] = int(len(g["x"]))
             entries.append(entry)
             continue
-        pts_l, refl, sidx, beam = _load_scans(run, scan_ts, cfg, desc=f"scans {k}")
+        pts_l, refl, sidx, beam = _load_scans(run, scan_ts, cfg)
         T_sub_laser = invert_se3(T_origin) @ ins.poses_at(scan_ts) @ rig.G_ins_laser
         pts = _place(pts_l, sidx, T_sub_laser)
         fields = {"x": pts[:, 0].astype(np.float32), "y": pts[:, 1].astype(np.float32),
@@ -524,8 +527,12 @@ def build_world_maps(world_dir: str | os.PathLike, config: MapConfig | None = No
     ``DIR/maps/<run>``)."""
     source = open_source(world_dir)
     names = runs or source.runs
-    return {r: build_map(source.run(r), source.path / "maps" / r, config, overwrite)
-            for r in progress(names, desc="runs")}
+    maps = {}
+    bar = progress(names, desc="maps (runs)", unit="run")
+    for r in bar:                   # one bar for the stage, the run being built beside it
+        bar.set_postfix_str(r)
+        maps[r] = build_map(source.run(r), source.path / "maps" / r, config, overwrite, show_progress=False)
+    return maps
 
 
 # =================================================================================== evaluation
@@ -629,7 +636,7 @@ def main(argv=None, prog=None) -> int:
         raise ConfigError("--out takes one run; a world or workspace writes to DIR/maps/<run>")
     t = time.perf_counter()
     for run_dir, out in progress(runs, desc="runs"):
-        m = build_map(run_dir, args.out or out, cfg, overwrite=args.overwrite)
+        m = build_map(run_dir, args.out or out, cfg, overwrite=args.overwrite, show_progress=False)
         pts = sum(s["num_points"] for s in m.submaps)
         gnd = sum(s["num_ground_points"] for s in m.submaps)
         print(f"{m.run}: {len(m)} submaps, {pts:,} points kept, {gnd:,} ground points removed "
@@ -641,19 +648,23 @@ def main(argv=None, prog=None) -> int:
 
 # ==================================================================================== figures
 def plot_scan(scan: np.ndarray, ax=None, title: str | None = None):
-    """One push-broom scan in the laser's own x-y plane, coloured by reflectance."""
+    """One push-broom scan in the laser's own x-y plane, coloured by reflectance. The axes are not
+    to the same scale: a scan is tens of metres wide and about a metre deep."""
     import matplotlib.pyplot as plt
 
-    ax = ax or plt.subplots(figsize=(5, 5))[1]
-    sc = ax.scatter(scan[:, 1], scan[:, 0], c=scan[:, 2], s=3, cmap="viridis")
-    ax.plot([0], [0], "r^", ms=8, label="laser")
-    ax.set_xlabel("laser y (m)")
-    ax.set_ylabel("laser x (m)  (points down on the RobotCar)")
-    ax.set_aspect("equal")
-    ax.invert_yaxis()
-    ax.set_title(title or f"one scan: {len(scan)} returns")
-    plt.colorbar(sc, ax=ax, label="reflectance", shrink=0.8)
-    ax.legend(loc="lower right")
+    if ax is None:
+        _, ax = plt.subplots(figsize=(10, 3.6), constrained_layout=True)
+    sc = ax.scatter(scan[:, 1], scan[:, 0], c=scan[:, 2], s=8, cmap="viridis")
+    ax.plot([0], [0], "r^", ms=9, label="laser")
+    lo, hi = min(scan[:, 0].min(), 0.0), max(scan[:, 0].max(), 0.0)
+    pad = 0.15 * max(hi - lo, 0.1)
+    ax.set_ylim(hi + pad, lo - pad)          # x points down on the RobotCar: draw it downwards
+    ax.set_xlabel("laser y (m), across the street")
+    ax.set_ylabel("laser x (m), down")
+    ax.set_title(title or f"one scan: {len(scan)} returns (axes not to scale)")
+    plt.colorbar(sc, ax=ax, label="reflectance", pad=0.01)
+    ax.legend(loc="upper left")
+    ax.grid(True, alpha=0.3)
     return ax
 
 
@@ -710,6 +721,50 @@ def plot_ground_removal(sm: Submap, ground_mask: np.ndarray | None = None, max_p
     axes[1].set_title("top view")
     axes[1].set_aspect("equal")
     return axes
+
+
+def plot_ground_removal_comparison(sm: Submap, masks: dict, max_points: int = 80000, seed: int = 0,
+                                   band_m: tuple[float, float] = (-1.0, 3.0), fig=None):
+    """Two ground removals of one submap compared point by point (``masks``: two ``{label: bool
+    mask over sm.all_points}``, True = removed). Left: a side view of the band near the road
+    (``band_m`` around the median ground height), points coloured by agreement -- removed by both,
+    kept by both, removed by one only -- so the difference shows; right: the same from above, the
+    disagreements only. Returns the figure."""
+    import matplotlib.pyplot as plt
+
+    if len(masks) != 2:
+        raise ConfigError(f"compare exactly two ground masks, got {len(masks)}")
+    (la, ma), (lb, mb) = masks.items()
+    pts = sm.all_points
+    for label, m in masks.items():
+        if np.shape(m) != (len(pts),):
+            raise ConfigError(f"mask {label!r} has shape {np.shape(m)}, the submap has {len(pts)} points")
+    g = rng(seed, "plot-ground-comparison")
+    sel = g.choice(len(pts), min(max_points, len(pts)), replace=False)
+    q = _level_coords(sm, pts[sel])
+    a, b = np.asarray(ma, bool)[sel], np.asarray(mb, bool)[sel]
+    ground_h = float(np.median(q[a | b, 2])) if (a | b).any() else 0.0
+    band = (q[:, 2] > ground_h + band_m[0]) & (q[:, 2] < ground_h + band_m[1])
+    groups = [(a & b, "removed by both", "0.55", 0.5, 1),
+              (~a & ~b, "kept by both", "tab:blue", 0.5, 1),
+              (a & ~b, f"removed by {la} only", "tab:red", 4, 3),
+              (~a & b, f"removed by {lb} only", "tab:orange", 4, 3)]
+    if fig is None:
+        fig = plt.figure(figsize=(15, 5.2), constrained_layout=True)
+    ax_side, ax_top = fig.subplots(1, 2, gridspec_kw={"width_ratios": [2.2, 1]})
+    for m, label, colour, size, z in groups:
+        k = m & band
+        ax_side.scatter(q[k, 0], q[k, 2], s=size, c=colour, lw=0, zorder=z, rasterized=True,
+                        label=f"{label} ({int(m.sum() * len(pts) / len(sel)):,})")
+    ax_side.set(xlabel="horizontal a (m)", ylabel="height (m)",
+                title=f"side view of the road band ({band_m[0]:+g} to {band_m[1]:+g} m)")
+    ax_side.legend(markerscale=4, loc="upper left", fontsize=9, framealpha=0.9)
+    ax_top.scatter(q[~a & ~b, 0], q[~a & ~b, 1], s=0.2, c="0.8", lw=0, rasterized=True)
+    for m, label, colour, size, z in groups[2:]:
+        ax_top.scatter(q[m, 0], q[m, 1], s=3, c=colour, lw=0, zorder=z, rasterized=True)
+    ax_top.set(xlabel="horizontal a (m)", ylabel="horizontal b (m)", title="from above: where they disagree",
+               aspect="equal")
+    return fig
 
 
 def project_submap(sm: Submap, T_submap_camera: np.ndarray, model, image_size):

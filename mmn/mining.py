@@ -952,7 +952,8 @@ def plot_candidates(result: SubmapMining, frame: int, image: np.ndarray, ax=None
 
 
 def plot_rejections(counts: dict, ax=None):
-    """The funnel of the mining: how many candidates each rule saw and rejected."""
+    """The funnel of the mining: the share of the candidates each rule saw that it rejected (a
+    linear scale, so 2 % looks like 2 %), with the counts beside each bar."""
     import matplotlib.pyplot as plt
 
     if ax is None:
@@ -973,15 +974,15 @@ def plot_rejections(counts: dict, ax=None):
     y = np.arange(len(rows))[::-1]
     total = np.array([r[1] for r in rows], float)
     rej = np.array([r[2] for r in rows], float)
-    ax.barh(y, total, color="lightgrey", label="seen")
-    ax.barh(y, rej, color="tab:red", alpha=0.7, label="rejected")
-    for yy, r, t in zip(y, rows, total):
-        ax.text(t, yy, f"  {r[2]:,} / {r[1]:,}: {r[3]}", va="center", fontsize=8)
+    share = np.divide(rej, total, out=np.zeros_like(rej), where=total > 0)
+    ax.barh(y, np.ones_like(share), color="0.9", label="kept")
+    ax.barh(y, share, color="tab:red", alpha=0.75, label="rejected")
+    for yy, r, f in zip(y, rows, share):
+        ax.text(1.01, yy, f"{100 * f:.1f} %: {r[2]:,} of {r[1]:,} ({r[3]})", va="center", fontsize=8)
     ax.set_yticks(y, [r[0] for r in rows])
-    ax.set_xscale("log")
-    ax.set_xlim(1, total.max() * 200)
-    ax.set_xlabel("count (log)")
-    ax.legend(loc="lower right")
+    ax.set_xlim(0, 1)
+    ax.set_xlabel("share of what the rule saw that it rejected")
+    ax.legend(loc="lower right", fontsize=8)
     return ax
 
 

@@ -368,7 +368,9 @@ class VotePrior:
 
 @dataclass
 class VoteResult:
-    """What :func:`vote_pose` found. ``R_world_image``/``centre`` the pose (None when none)."""
+    """What :func:`vote_pose` found. ``R_world_image``/``centre`` the pose (None when none);
+    ``inliers`` the candidate rows within ``reproj_px``; ``support_pairs`` (S, 2) the verifier's
+    (patch, 3D point) rows that scored for the pose (None without a verifier)."""
 
     R_world_image: np.ndarray | None
     centre: np.ndarray | None
@@ -378,6 +380,7 @@ class VoteResult:
     hypotheses: int = 0
     failure: str | None = None
     reason: str = ""
+    support_pairs: np.ndarray | None = None
 
     @property
     def T_image_world(self) -> np.ndarray | None:
@@ -540,20 +543,21 @@ def vote_pose(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, gravity
                     x, R, c, score, sup = x2, R2, c2, score2, sup2
             support = len(sup)
         else:
+            sup = None
             pr, z = _project(R, c, p3, K)
             err = np.linalg.norm(pr - p2, axis=1)
             support = len(_unique_matches(err, (err < cfg.reproj_px) & (z > 0), patch, point))
             score = float(support)
         if best is None or score > best[0]:
-            best = (score, support, R, c)
+            best = (score, support, R, c, sup)
     if best is None:
         return VoteResult(None, None, empty, hypotheses=0, failure="no_solution", reason="no vote peak")
-    score, support, R, c = best
+    score, support, R, c, sup = best
     pr, z = _project(R, c, p3, K)
     err = np.linalg.norm(pr - p2, axis=1)
     inliers = _unique_matches(err, (err < cfg.reproj_px) & (z > 0), patch, point)
     res = VoteResult(R, c, inliers.astype(np.int64), score=float(score), support=int(support),
-                     hypotheses=len(peaks))
+                     hypotheses=len(peaks), support_pairs=sup)
     if support < cfg.min_support:
         res.failure = "too_few_inliers"
         res.reason = (f"best pose has {support} supporting matches at {cfg.reproj_px:g} px, fewer than "

@@ -62,3 +62,26 @@ def test_table_errors_and_figure(tmp_path):
     lines = [ln for ln in fig.axes[0].get_lines() if ln.get_label().startswith("fewer")]
     assert [list(ln.get_xdata()) for ln in lines] == [[3000, 12000], [6000, 12000]]
     assert np.allclose(lines[0].get_ydata(), [0.4, 0.6])
+
+
+def test_descriptor_size_arms_train_their_D_and_make_table_ii(tiny_world_dataset, tmp_path, monkeypatch):
+    from mmn.retrieval import embed_test_data, evaluation_submaps
+
+    first = evaluation_submaps(tiny_world_dataset)[:1]
+    monkeypatch.setattr(S, "embed_test_data", lambda model, root, **kw: embed_test_data(model, root, submaps=first, **kw))
+    assert {a[0]: a[3] for a in S.ARMS if a[0].startswith("dim-")} == {"dim-64": 64, "dim-256": 256}
+    argv = ["--dataset", str(tiny_world_dataset), "--out", str(tmp_path / "study"), "--epoch-size", "64",
+            "--frame-stride", "200", "--arms", "dim-64", "--no-progress", "--num-workers", "0", "--steps", "1"]
+    assert S.main(argv) == 0
+    rec = json.loads((tmp_path / "study" / "dim-64" / "heldout-1.json").read_text())
+    assert rec["descriptor_dim"] == 64 and "--descriptor-dim 64" in rec["command"]
+    # Table II: the full-set arm (D = 128, also when written before D was recorded) and the dim arms
+    heldout = {"ks": [1, 5, 10], "recall": [0.01, 0.05, 0.1], "chance": [0.001, 0.005, 0.01], "median_rank": 50.0,
+               "mean_volumes": 1000.0, "pairs": 100}
+    records = [{"arm": a, "steps": 10, "val_recall@1": 0.1, "val_recall@5": v, "val_chance@5": 0.15,
+                "heldout": heldout, **({"descriptor_dim": d} if d else {})}
+               for a, d, v in (("dim-256", 256, 0.3), ("places-1/4", None, 0.2), ("all", None, 0.4), ("dim-64", 64, 0.35))]
+    assert [r["arm"] for r in S.dimension_rows(records)] == ["dim-64", "all", "dim-256"]
+    table = S.format_dimension_rows(records)
+    assert [ln.split("|")[1].strip() for ln in table.splitlines()[2:5]] == ["64", "128", "256"]
+    assert "0.350" in table and "chance" in table

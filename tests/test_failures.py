@@ -174,13 +174,13 @@ def test_cause_rules_assign_known_synthetic_frames():
     # enough correct candidates, but the estimator rejects every pose: a RANSAC failure
     rans = _cause(make_frame(15, n), np.arange(n), rules=rules, min_inliers=1000)
     assert rans.record.status == "failed" and rans.record.failure == "too_few_inliers"
-    assert rans.num_correct == n and rans.cause == "ransac_failure"
+    assert rans.num_correct == n and rans.cause == "estimator_failure"
     # correct matches: a success has no cause
     ok = _cause(make_frame(16, n), np.arange(n), rules=rules)
     assert ok.success and ok.cause is None
     counts = F.cause_counts([tree, desc, walls, cars, few, rans, ok])
     assert counts == {"empty_database": 0, "few_patches": 1, "flat_walls": 1, "few_3d_keypoints": 1,
-                      "tree_dominated": 1, "descriptor_failure": 1, "ransac_failure": 1}
+                      "tree_dominated": 1, "descriptor_failure": 1, "estimator_failure": 1}
 
 
 def test_ransac_budget_turns_a_low_correct_share_into_a_descriptor_failure():
@@ -289,6 +289,11 @@ def test_browser_builds_and_steps_headless(synthetic_result):
     assert [v for _, v in c["pick"].options] == [1] and c["pick"].value == 1
     c["filter"].value = "failed"
     assert [v for _, v in c["pick"].options] == [1, 2, 3]
+    c["next"].click()
+    assert c["pick"].value == 2 and c["slider"].value == 1
+    c["previous"].click()
+    c["previous"].click()                      # stops at the first frame
+    assert c["pick"].value == 1 and c["slider"].value == 0
 
 
 def test_write_report(synthetic_result, tmp_path):
@@ -369,7 +374,8 @@ def tiny_analysis(tiny_world_dataset):
     sd_db = dataclasses.replace(sd, points3d=no_db.points3d, labels3d=no_db.labels3d,
                                 volume_desc=np.zeros((0, 16), np.float32), queries=[no_db],
                                 patch_desc=[sd.patch_desc[0]])
-    res = F.analyze(TINY, descriptors=[sd, sd_kp, sd_db], show_progress=False, iterations=2000)
+    res = F.analyze(TINY, descriptors=[sd, sd_kp, sd_db], show_progress=False, estimator="magsac",
+                    iterations=2000)
     return res, queries
 
 
@@ -443,3 +449,55 @@ def test_tiny_random_descriptors_fail_near_chance(tiny_analysis):
     import matplotlib.pyplot as plt
 
     plt.close(fig)
+
+
+def test_a_success_without_near_correct_evidence_is_flagged_a_chance_pass(mixed_frame):
+    _, fa = mixed_frame
+    assert fa.success and fa.evidence == fa.evidence_exact == int(fa.inlier.sum()) == 20
+    assert fa.chance_pass is False and fa.to_dict()["chance_pass"] is False
+    # wrong matches only, and a gate that passes any pose: the success is a chance pass
+    fi = make_frame(50, 40)
+    lucky = F.analyze_frame(fi, *descriptors(40, wrong_targets(40)), k=1, gate=(1e9, 180.0), **FAST)
+    if lucky.has_pose:
+        assert lucky.success and lucky.evidence_exact == 0
+        assert lucky.evidence_near < F.CauseRules().min_explaining and lucky.chance_pass is True
+        assert "CHANCE PASS" in lucky.describe()
+    # the same frame with every near pair counted as explaining: no longer a chance pass
+    generous = F.analyze_frame(fi, *descriptors(40, wrong_targets(40)), k=1, gate=(1e9, 180.0),
+                               rules=F.CauseRules(near_px=1e9, min_explaining=1), **FAST)
+    if generous.has_pose:
+        assert generous.chance_pass is False
+    res = F.FailureAnalysis(frames=[fa, lucky], config={})
+    assert res.summary["chance_passes"] == int(bool(lucky.chance_pass))
+    assert lucky.has_pose                                   # the pose exists, so the checks above ran
+
+
+def test_vote_analysis_has_the_evaluations_pose(tiny_world_dataset):
+    """The vote estimator, as the analysis runs it, gives the evaluation's honest/vote pose."""
+    from mmn.dataset import DatasetInfo, load_test_queries
+    from mmn.localize import localize_test_query, rig_camera_height, submap_ground, VoteContext
+    from mmn.retrieval import SubmapDescriptors, evaluation_submaps
+
+    run, submap = evaluation_submaps(tiny_world_dataset)[0]
+    queries = list(load_test_queries(tiny_world_dataset, num_points=16, submaps=[(run, submap)]))
+    queries = sorted(queries, key=lambda q: -len(q.gt_pairs))[:2]          # the most pairs to plant
+    g = np.random.default_rng(3)
+    vd = g.standard_normal((len(queries[0].points3d), 16)).astype(np.float32)
+    pds = []
+    for q in queries:
+        pd = g.standard_normal((len(q.keypoints), 16)).astype(np.float32)
+        pd[q.gt_pairs[:, 0]] = vd[q.gt_pairs[:, 1]] + 0.05 * g.standard_normal((len(q.gt_pairs), 16))
+        pds.append(pd)
+    sd = SubmapDescriptors(run=run, submap=submap, points3d=queries[0].points3d, labels3d=queries[0].labels3d,
+                           volume_desc=vd, queries=queries, patch_desc=pds, frames_total=len(queries))
+    res = F.analyze(tiny_world_dataset, descriptors=[sd], show_progress=False, estimator="vote", likelihood=None)
+    assert res.config["estimator"] == "vote" and res.config["vote"]["verification"] == "inlier count"
+    info = DatasetInfo(tiny_world_dataset)
+    mapping = [r for r in info.meta["world"]["runs"] if r != run]
+    ctx = VoteContext(submap_ground(info.world_path, run, submap), rig_camera_height(info.world_path, mapping),
+                      imu_tilt_sigma_deg=L.DEFAULT_IMU_TILT_SIGMA_DEG)
+    for fa, q, pd in zip(res.frames, queries, pds):
+        (ref,) = localize_test_query(q, pd, vd, protocols=("honest",), estimators=("vote",), vote=ctx)
+        assert fa.record.status == ref.status and fa.record.num_inliers == ref.num_inliers
+        assert (fa.record.t_m is None and ref.t_m is None) or fa.record.t_m == pytest.approx(ref.t_m)
+    assert any(f.success for f in res.frames)          # the planted matches localise

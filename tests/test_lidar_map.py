@@ -217,3 +217,29 @@ def test_cli(exact_map, capsys):
     w, m = exact_map
     assert lm.main(["--world", str(w.path)]) == 0
     assert "submaps" in capsys.readouterr().out
+
+
+def test_ground_removal_comparison_colours_each_point_by_agreement(exact_map):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from mmn.errors import ConfigError
+
+    w, m = exact_map
+    sm = m.load_submap(1)
+    local = np.zeros(len(sm.all_points), bool)
+    local[len(sm.points):] = True
+    plane = lm.remove_ground(sm.all_points, sm.up, lm.MapConfig(ground="plane"))
+    fig = lm.plot_ground_removal_comparison(sm, {"plane": plane, "local": local}, max_points=len(sm.all_points))
+    side = fig.axes[0]
+    counts = {c.get_label().rsplit(" (", 1)[0]: int(c.get_label().rsplit("(", 1)[1].rstrip(")").replace(",", ""))
+              for c in side.collections}
+    assert counts == {"removed by both": int((plane & local).sum()), "kept by both": int((~plane & ~local).sum()),
+                      "removed by plane only": int((plane & ~local).sum()),
+                      "removed by local only": int((~plane & local).sum())}
+    assert sum(counts.values()) == len(sm.all_points)
+    with pytest.raises(ConfigError, match="exactly two"):
+        lm.plot_ground_removal_comparison(sm, {"plane": plane})
+    with pytest.raises(ConfigError, match="shape"):
+        lm.plot_ground_removal_comparison(sm, {"plane": plane[:-1], "local": local})
+    matplotlib.pyplot.close("all")

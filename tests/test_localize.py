@@ -645,3 +645,23 @@ def test_summaries_of_prior_records_report_the_expectation():
     assert [g["success_rate"] for g in s["gates"]] == pytest.approx(np.mean([r.gate_shares for r in recs], 0))
     plain = L.summarize([L.FrameRecord.from_dict({**r.to_dict(), "gate_shares": None}) for r in recs])
     assert "expected_over_draws" not in plain      # single draws otherwise
+
+
+def test_success_curves_keep_one_colour_per_protocol_and_one_style_per_estimator():
+    import dataclasses
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    honest = [_rec("localised", 1.0, 2.0), _rec("failed")]
+    prior = [dataclasses.replace(_rec("localised", 3.0, 5.0, protocol="prior"), estimator="vote")]
+    for order in ((("a", honest), ("b", prior)), (("b", prior), ("a", honest))):   # the order does not matter
+        fig = L.plot_success_curves(dict(order))
+        lines = {ln.get_label(): ln for ln in fig.axes[0].get_lines()}
+        assert lines["a"].get_color() == L.PROTOCOL_COLORS["honest"] and lines["a"].get_linestyle() == "--"
+        assert lines["b"].get_color() == L.PROTOCOL_COLORS["prior"] and lines["b"].get_linestyle() == "-"
+        plt.close(fig)
+    assert len(set(L.PROTOCOL_COLORS.values())) == len(L.PROTOCOL_COLORS)
+    assert set(L.PROTOCOL_COLORS) >= set(L.ALL_PROTOCOLS)

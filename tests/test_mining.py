@@ -346,3 +346,22 @@ def test_skips_a_submap_without_keypoints_and_a_frame_without_sift(world, monkey
         r = mining.mine_submap(m, 0, truth=world.truth(run))
     assert r.counts["frames_without_sift"] == 1 and len(r.pairs) > 0
     assert any(issubclass(w.category, MMNWarning) and "no SIFT" in str(w.message) for w in caught)
+
+
+def test_rejection_plot_draws_each_rules_share_on_a_linear_scale():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    counts = {"iss_keypoints": 1000, "iss_rejected_volume": 300, "sift_keypoints": 50_000,
+              "sift_rejected_scale": 800, "sift_rejected_bounds": 20_000, "projections": 9000,
+              "projections_outside_image": 1000, "projections_occluded": 2000, "projections_no_sift_3px": 3000,
+              "tracks": 400, "tracks_rejected_views": 100, "tracks_rejected_suppression_3d": 30,
+              "pairs": 990, "observations_rejected_suppression_2d": 10}
+    ax = mining.plot_rejections(counts)
+    shares = [p.get_width() for p in ax.patches if p.get_facecolor()[0] > 0.5 and p.get_facecolor()[1] < 0.5]
+    assert shares == pytest.approx([300 / 1000, 800 / 50_000, 20_000 / 49_200, 2000 / 8000, 3000 / 6000,
+                                    100 / 400, 30 / 300, 10 / 1000])
+    assert ax.get_xscale() == "linear" and ax.get_xlim() == (0.0, 1.0)
+    plt.close("all")

@@ -110,6 +110,12 @@ def test_rank_verifier_prefers_the_true_pose():
                     verifier=ver)
     t, rot = _errors(r.R_world_image, r.centre, st)
     assert r.failure is None and t < 0.5 and rot < 2.0
+    # the support the pose was verified on is reported, and it is the verifier's own at that pose
+    _, sup_at = ver.score(r.R_world_image, r.centre, st.K, V.VoteConfig().reproj_px, V.VoteConfig().max_depth_m)
+    assert r.support_pairs is not None and np.array_equal(r.support_pairs, sup_at) and len(sup_at) == r.support
+    assert np.isin(r.support_pairs[:, 0], np.flatnonzero(st.correct)).mean() > 0.9
+    plain = V.vote_pose(st.points2d, st.points3d, st.K, st.gravity_image, st.ground, st.camera_height_m)
+    assert plain.support_pairs is None                     # no verifier, no support pairs
 
 
 def test_rank_quantiles_and_likelihood_file(tmp_path):

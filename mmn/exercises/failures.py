@@ -70,7 +70,7 @@ def min_inlier_share(iterations: float, sample_size: int, confidence: float = 0.
 def check_min_inlier_share(fn: Callable) -> None:
     """``fn(iterations, sample_size, confidence)`` -> the smallest inlier share a RANSAC budget can
     find (:func:`min_inlier_share`): below it a frame fails for want of correct candidates, not
-    for RANSAC's sake -- the line between ``descriptor_failure`` and ``ransac_failure``."""
+    for RANSAC's sake -- the line between ``descriptor_failure`` and ``estimator_failure``."""
     name = _name(fn, "min_inlier_share")
     ref = "mmn.exercises.min_inlier_share (= mmn.failures.rules.min_inlier_ratio)"
     g = case_rng(15)

@@ -3,11 +3,12 @@
 :func:`flag_prevalence`) and over a dataset (:func:`analyze` -> :class:`FailureAnalysis`).
 
 It is an *analysis*: localisation runs under the **honest** protocol (every top-K candidate into
-RANSAC, no ground truth), then the synthetic world's truth is used to explain the outcome.
+RANSAC or the vote, no ground truth), then the synthetic world's truth is used to explain the outcome.
 :func:`analyze` (one entry point; also ``python -m mmn.failures``) embeds each test submap's ISS
 volumes once and the SIFT patches of every ``frame_stride``-th query image
 (:func:`mmn.retrieval.embed_test_data`, descriptors cached on disk), retrieves the top-K volumes per
-patch, localises with PnP + RANSAC (:func:`mmn.localize.estimate_pose`) and returns a
+patch, localises with the estimator the demo headlines, gravity-aware pose voting (or PnP + RANSAC:
+``estimator="magsac"``/``"epnp"``; :func:`mmn.localize.estimate_pose`), and returns a
 :class:`FailureAnalysis`:
 
 * **per class** (:data:`mmn.classes.GROUPS`: ground, facade, window, pole, car, tree; ``other``
@@ -15,7 +16,9 @@ patch, localises with PnP + RANSAC (:func:`mmn.localize.estimate_pose`) and retu
   keypoint's pixel -- the number of candidates, the **match precision** (share of candidates that
   are correct), recall@K of the ground-truth pairs, and the **share of RANSAC inliers** (in all
   frames with a pose and in the successful ones) beside the share of candidates;
-* **failed frames grouped by cause**, by explicit rules (:mod:`mmn.failures.rules`);
+* **failed frames grouped by cause**, by explicit rules (:mod:`mmn.failures.rules`), and
+  **successes judged by their evidence** -- the correct and near pairs behind the pose; a success
+  that none explains is a *chance pass*;
 * per frame a :class:`FrameAnalysis` (JSON-serialisable with :meth:`FrameAnalysis.to_dict`, arrays
   kept for drawing).
 
@@ -45,14 +48,16 @@ from ..dataset import DatasetInfo
 from ..errors import ConfigError, MissingFileError, MMNWarning
 from ..geometry import project_pinhole
 from ..lidar_map import load_map
-from ..localize import (build_correspondences, DEFAULT_SETTINGS, estimate_pose, estimator_config,
-                        FrameRecord, get_settings, mutual_mask, PAPER_GATE, pnp_pose_from_camera,
-                        pose_errors, summarize)
+from ..localize import (build_correspondences, DEFAULT_IMU_TILT_SIGMA_DEG, DEFAULT_SETTINGS,
+                        estimate_pose, estimator_config, FrameRecord, get_settings, mutual_mask,
+                        PAPER_GATE, pnp_pose_from_camera, pose_errors, PRIOR_ESTIMATORS,
+                        rig_camera_height, submap_ground, summarize, VoteContext)
+from ..pose_voting import checkpoint_likelihood, MatchLikelihood
 from ..retrieval import embed_test_data, top_k
 from ..utils import derive_seed, progress
 from ..sources import open_source
 from .rules import (CauseRules, CAUSES, DEFAULT_ESTIMATOR, DEFAULT_FRAME_STRIDE, DEFAULT_K, FLAGS,
-                    group_index, GROUP_NAMES, min_inlier_ratio)
+                    group_index, GROUP_NAMES, min_inlier_ratio, SUCCESS_FLAGS)
 from .tables import format_cause_table, format_class_table
 
 
@@ -186,10 +191,25 @@ class FrameAnalysis:
     visible_groups: np.ndarray | None = field(default=None, repr=False)
     chance: dict | None = field(default=None, repr=False)
     T_est: np.ndarray | None = field(default=None, repr=False)
+    #: the vote estimator's verified support: (patch, volume) pairs (None for RANSAC)
+    support_pairs: np.ndarray | None = field(default=None, repr=False)
+    #: the pose's evidence (its inliers and, for the vote, its support), judged with the truth:
+    #: pairs within the truth radius (exact), within ``CauseRules.near_px`` (near), and whether the
+    #: success is a chance pass (fewer than ``CauseRules.min_explaining`` near pairs); None
+    #: without truth or pose
+    evidence: int | None = None
+    evidence_exact: int | None = None
+    evidence_near: int | None = None
+    chance_pass: bool | None = None
 
     @property
     def has_pose(self) -> bool:
         return self.T_est is not None
+
+    @property
+    def num_correct_inliers(self) -> int | None:
+        return None if self.correct is None else int((self.inlier & self.correct).sum())
+
 
     def to_dict(self) -> dict[str, Any]:
         keys = ("index", "image_id", "run", "submap", "camera", "timestamp", "num_patches",
@@ -199,7 +219,10 @@ class FrameAnalysis:
         d = {k: getattr(self, k) for k in keys}
         d["record"] = self.record.to_dict()
         d["num_inliers"] = int(self.inlier.sum())
-        d["num_correct_inliers"] = None if self.correct is None else int((self.inlier & self.correct).sum())
+        d["num_correct_inliers"] = self.num_correct_inliers
+        d["num_support"] = None if self.support_pairs is None else int(len(self.support_pairs))
+        for k_ in ("evidence", "evidence_exact", "evidence_near", "chance_pass"):
+            d[k_] = getattr(self, k_)
         return d
 
     def describe(self) -> str:
@@ -209,8 +232,12 @@ class FrameAnalysis:
         lines = [f"[{self.index}] {self.image_id}  (submap {self.submap})",
                  f"  {'SUCCESS' if self.success else 'FAILED'} ({r.status}{', ' + r.failure if r.failure else ''}): "
                  f"{err}, {r.num_inliers} inliers"
-                 + ("" if self.correct is None else f" ({int((self.inlier & self.correct).sum())} correct)"),
-                 f"  cause: {self.cause or '-'}"
+                 + ("" if self.correct is None else f" ({int((self.inlier & self.correct).sum())} correct)")
+                 + ("" if self.support_pairs is None else f", verified on {len(self.support_pairs)} patches")
+                 + ("" if self.evidence_near is None else
+                    f"; evidence {self.evidence} pairs: {self.evidence_exact} correct (3 px), "
+                    f"{self.evidence_near} near (truth)"),
+                 f"  cause: {self.cause or ('CHANCE PASS -- ' + SUCCESS_FLAGS['chance_pass'] if self.chance_pass else '-')}"
                  + (f" -- {CAUSES[self.cause]}" if self.cause in CAUSES else ""),
                  f"  {self.num_patches} SIFT patches, {self.num_volumes} 3D keypoints in the submap, "
                  f"{'?' if self.num_visible_3d is None else self.num_visible_3d} visible",
@@ -246,9 +273,9 @@ def _descriptor_array(desc, n: int, what: str, image_id: str) -> np.ndarray:
 
 
 def analyze_frame(fi: FrameInputs, patch_desc: np.ndarray, volume_desc: np.ndarray, *,
-                  index: int = 0, k: int | None = None, estimator: str = DEFAULT_ESTIMATOR,
+                  index: int = 0, k: int | None = None, estimator: str = "magsac",
                   settings=None, rules: CauseRules = CauseRules(), seed: int = 0,
-                  gate: tuple[float, float] = PAPER_GATE, **estimator_options) -> FrameAnalysis:
+                  gate: tuple[float, float] = PAPER_GATE, prior=None, **estimator_options) -> FrameAnalysis:
     """Localise one frame under the honest protocol and explain the outcome with the truth.
 
     ``patch_desc`` (P, D) and ``volume_desc`` (M, D) are the descriptors of ``fi.kp2d`` and
@@ -256,8 +283,10 @@ def analyze_frame(fi: FrameInputs, patch_desc: np.ndarray, volume_desc: np.ndarr
     the localisation exactly the evaluation's honest protocol (its K, filters, sampler and
     threshold, and the same RANSAC seed, so the poses are those :func:`mmn.evaluation.evaluate`
     reports); None: plain top-``k`` (default 5) with the estimator's own options.
-    ``estimator_options`` override both. Never raises on degenerate frames (no patches, empty
-    database): they come back failed, with their cause.
+    ``estimator_options`` override both. ``prior`` (a :class:`mmn.pose_voting.VotePrior`, what
+    :meth:`mmn.localize.VoteContext.prior` gives for the query) is what ``estimator="vote"`` needs.
+    Never raises on degenerate frames (no patches, empty database): they come back failed, with
+    their cause.
     """
     cfg = None
     if settings is not None:
@@ -311,7 +340,9 @@ def analyze_frame(fi: FrameInputs, patch_desc: np.ndarray, volume_desc: np.ndarr
         np.zeros(len(gt), bool)
 
     # ---- localisation (the evaluation's honest protocol)
-    sampler = options.get("sampler") or estimator_config(estimator)["sampler"]
+    sampler = options.get("sampler") or estimator_config(estimator).get("sampler")
+    if estimator in PRIOR_ESTIMATORS:
+        options.update(prior=prior, patch_ids=corr.patch_idx, point_ids=corr.volume_idx)
     res = estimate_pose(corr.points2d, corr.points3d, fi.K, estimator,
                         order=corr.order if sampler == "prosac" else None,
                         seed=derive_seed(seed, "pnp", "honest", fi.image_id) % (2**31), **options)
@@ -330,6 +361,25 @@ def analyze_frame(fi: FrameInputs, patch_desc: np.ndarray, volume_desc: np.ndarr
         rec.T_world_camera = T_est.tolist()
         rec.t_m, rec.r_deg, rec.r_euler_rad = float(e["t_m"]), float(e["r_deg"]), float(e["r_euler_rad"])
     success = rec.success(gate)
+
+    # ---- the pose's evidence, judged with the truth: its inliers and the vote's support pairs
+    support = None if res.support_pairs is None or res.T_image_world is None else \
+        np.asarray(res.support_pairs, np.int64).reshape(-1, 2)
+    evidence = exact = near = chance_pass = None
+    if res.T_image_world is not None:
+        pairs = np.stack([corr.patch_idx[inlier], corr.volume_idx[inlier]], 1).reshape(-1, 2)
+        if support is not None:
+            pairs = np.concatenate([pairs, support])
+        pairs = np.unique(pairs, axis=0) if len(pairs) else pairs.astype(np.int64)
+        evidence = int(len(pairs))
+        if fi.has_truth:
+            err_e = np.linalg.norm(fi.uv3d_true[pairs[:, 1]] - fi.kp2d[pairs[:, 0]], axis=1)
+            seen = np.asarray(fi.visible3d, bool)[pairs[:, 1]]
+            with np.errstate(invalid="ignore"):
+                exact = int((seen & (err_e <= fi.truth_radius_px)).sum())
+                near = int((seen & (err_e <= rules.near_px)).sum())
+    if near is not None:
+        chance_pass = bool(success) and near < rules.min_explaining
 
     # ---- cause
     num_correct = None if correct is None else int(correct.sum())
@@ -362,7 +412,7 @@ def analyze_frame(fi: FrameInputs, patch_desc: np.ndarray, volume_desc: np.ndarr
         elif few_correct:
             cause = "tree_dominated" if tree else "descriptor_failure"
         else:
-            cause = "ransac_failure"
+            cause = "estimator_failure"
 
     return FrameAnalysis(
         index=int(index), image_id=fi.image_id, run=fi.run, submap=fi.submap, camera=fi.camera,
@@ -373,7 +423,9 @@ def analyze_frame(fi: FrameInputs, patch_desc: np.ndarray, volume_desc: np.ndarr
         patch_idx=corr.patch_idx, volume_idx=corr.volume_idx, correct=correct, inlier=inlier,
         cand_group3d=g3_all[corr.volume_idx] if n else np.zeros(0, np.int8), cand_group2d=cand_g2,
         gt_group3d=g3_all[gt[:, 1]] if len(gt) else np.zeros(0, np.int8), gt_group2d=gt_g2,
-        gt_hit=gt_hit, visible_groups=vis_groups, chance=chance, T_est=T_est)
+        gt_hit=gt_hit, visible_groups=vis_groups, chance=chance, T_est=T_est,
+        support_pairs=support, evidence=evidence, evidence_exact=exact, evidence_near=near,
+        chance_pass=chance_pass)
 
 
 def _chance_terms(fi: FrameInputs, g2: np.ndarray, g3: np.ndarray) -> dict:
@@ -521,7 +573,13 @@ class FailureAnalysis:
 
     @property
     def summary(self) -> dict:
-        return summarize(self.records)
+        """The localisation summary (:func:`mmn.localize.summarize`) with ``chance_passes``: the
+        successes that fewer than ``CauseRules.min_explaining`` near-correct pairs explain (None
+        without truth)."""
+        s = summarize(self.records)
+        flags = [f.chance_pass for f in self.frames if f.success]
+        s["chance_passes"] = None if any(v is None for v in flags) else int(sum(flags))
+        return s
 
     @property
     def failed(self) -> list[FrameAnalysis]:
@@ -582,7 +640,8 @@ def analyze(dataset, checkpoint=None, *, model=None, descriptors: Iterable | Non
             traversal: str | None = None, frame_stride: int = DEFAULT_FRAME_STRIDE,
             settings="default", k: int | None = None, estimator: str = DEFAULT_ESTIMATOR,
             rules: CauseRules | None = None, cache_dir="default", seed: int = 0,
-            show_progress: bool | None = None, **estimator_options) -> FailureAnalysis:
+            show_progress: bool | None = None, likelihood="auto",
+            imu_tilt_sigma_deg: float = DEFAULT_IMU_TILT_SIGMA_DEG, **estimator_options) -> FailureAnalysis:
     """Run the failure analysis on a dataset's held-out traversal (see the module docstring).
 
     ``dataset``: a dataset folder or :class:`mmn.dataset.DatasetInfo`; the descriptors come from
@@ -597,6 +656,13 @@ def analyze(dataset, checkpoint=None, *, model=None, descriptors: Iterable | Non
     registered name (``mmn.configs.names("localization")``); None: plain top-``k``), so the analysed poses are the
     ones the evaluation reports; ``k`` overrides its K. ``estimator_options`` override
     :data:`mmn.localize.ESTIMATORS` ``[estimator]``.
+
+    ``estimator`` (default ``"vote"``, the one the demo headlines; ``"magsac"``/``"epnp"`` for PnP +
+    RANSAC): the vote estimator gets what the evaluation gives it -- each submap's mapped ground,
+    the rig's camera height measured on the other traversals' maps, the query's up direction with
+    a simulated IMU error of ``imu_tilt_sigma_deg``, and the match ``likelihood`` (``"auto"``: the
+    one stored beside the checkpoint, if any; a :class:`mmn.pose_voting.MatchLikelihood`, its file,
+    or None: inlier count) -- so its poses are the evaluation's ``honest``/``vote`` poses.
 
     Cost: embedding the patches the first time dominates; from the descriptor cache it is RANSAC
     alone (MAGSAC++ runs all its iterations on frames with few correct candidates).
@@ -634,6 +700,21 @@ def analyze(dataset, checkpoint=None, *, model=None, descriptors: Iterable | Non
                       "classes or visibility (not available)", MMNWarning, stacklevel=2)
     truths: dict[str, Any] = {}
     cfg = info.config
+    vote_contexts: dict[tuple, VoteContext] = {}
+    vote_info = None
+    if estimator in PRIOR_ESTIMATORS:
+        if likelihood == "auto":
+            likelihood = checkpoint_likelihood(checkpoint, model) if checkpoint is not None else None
+        elif likelihood is not None and not hasattr(likelihood, "log_lr"):
+            likelihood = MatchLikelihood.load(likelihood)
+        evaluated = {sd.run for sd in submaps}
+        mapping_runs = [r for r in info.meta["world"]["runs"] if r not in evaluated] or \
+            [r for r in info.meta["world"]["runs"] if r != info.meta["world"].get("test_run")]
+        camera_height = rig_camera_height(info.world_path, mapping_runs)
+        vote_info = {"camera_height_m": camera_height, "camera_height_from": mapping_runs[:1],
+                     "imu_tilt_sigma_deg": float(imu_tilt_sigma_deg),
+                     "likelihood": None if likelihood is None else likelihood.source,
+                     "verification": "match likelihood" if likelihood is not None else "inlier count"}
     jobs = [(sd, q, pd) for sd in submaps for q, pd in zip(sd.queries, sd.patch_desc)]
     frames: list[FrameAnalysis] = []
     inputs: dict[int, FrameInputs] = {}
@@ -647,15 +728,25 @@ def analyze(dataset, checkpoint=None, *, model=None, descriptors: Iterable | Non
             truth = truths[q.run]
         fi = frame_inputs(q, truth, cfg)
         inputs[i] = fi
+        prior = None
+        if vote_info is not None and len(sd.points3d):
+            key = (sd.run, int(sd.submap))
+            if key not in vote_contexts:
+                vote_contexts[key] = VoteContext(submap_ground(info.world_path, sd.run, sd.submap),
+                                                 vote_info["camera_height_m"], likelihood=likelihood,
+                                                 imu_tilt_sigma_deg=imu_tilt_sigma_deg)
+            prior = vote_contexts[key].prior(q, pd, sd.volume_desc, seed=seed)
         frames.append(analyze_frame(fi, pd, sd.volume_desc, index=i, k=k, estimator=estimator,
-                                    settings=cfg_settings, rules=rules, seed=seed, **estimator_options))
+                                    settings=cfg_settings, rules=rules, seed=seed, prior=prior,
+                                    **estimator_options))
     config = {"dataset": str(info.root), "world": str(info.world_path), "checkpoint": ckpt_name,
               "traversal": traversal or info.meta["world"].get("test_run"),
               "frame_stride": int(frame_stride),
               "k": int(cfg_settings.k if cfg_settings is not None else (k or DEFAULT_K)),
               "settings": None if cfg_settings is None else cfg_settings.to_dict(),
               "estimator": estimator,
-              "estimator_options": estimator_options, "protocol": "honest", "gate": list(PAPER_GATE),
+              "estimator_options": estimator_options, "vote": vote_info,
+              "protocol": "honest", "gate": list(PAPER_GATE),
               "rules": rules.to_dict(), "min_inlier_ratio": min_inlier_ratio(
                   estimator, **{k_: v for k_, v in estimator_options.items()
                                 if k_ in ("iterations", "confidence")}),

@@ -33,8 +33,9 @@ def main(argv=None, prog=None) -> int:
                         "plain top-K with the estimator's options")
     p.add_argument("--settings", dest="settings", help=argparse.SUPPRESS)   # the name before
     p.add_argument("--k", type=int, default=None, help="candidates per patch (default: the settings')")
-    p.add_argument("--estimator", default=DEFAULT_ESTIMATOR, choices=("epnp", "magsac"),
-                   help=f"PnP + RANSAC estimator ({DEFAULT_ESTIMATOR})")
+    p.add_argument("--estimator", default=DEFAULT_ESTIMATOR, choices=("vote", "magsac", "epnp"),
+                   help=f"pose estimator ({DEFAULT_ESTIMATOR}: gravity-aware pose voting, the demo's; "
+                        "magsac/epnp: PnP + RANSAC)")
     p.add_argument("--cache-dir", default="default",
                    help="descriptor cache (default DATASET/cache/descriptors; 'none' for no cache)")
     p.add_argument("--examples", type=int, default=2, help="example figures per cause (2)")

@@ -274,8 +274,8 @@ def plot_query(result: FailureAnalysis, index: int, fig=None, max_map_points: in
 
 # =================================================================================== browser
 def browse(result: FailureAnalysis, start: int = 0, show: bool = True):
-    """An ipywidgets browser over the analysed frames: a cause filter, a slider and a dropdown
-    redraw the Fig. 9-style view and print the frame's record. Returns the widget (None, after
+    """An ipywidgets browser over the analysed frames: a cause filter, previous/next buttons, a
+    slider and a dropdown redraw the Fig. 9-style view and print the frame's record. Returns the widget (None, after
     drawing frame ``start`` statically, when ipywidgets is missing). Works headless: building it
     renders the first frame into its output area."""
     import matplotlib.pyplot as plt
@@ -355,11 +355,21 @@ def browse(result: FailureAnalysis, start: int = 0, show: bool = True):
         state["busy"] = False
         draw(change["new"])
 
+    previous = W.Button(description="◀ previous", layout=W.Layout(width="110px"))
+    following = W.Button(description="next ▶", layout=W.Layout(width="110px"))
+
+    def step(delta):
+        slider.value = min(max(slider.value + delta, slider.min), slider.max)
+
+    previous.on_click(lambda _: step(-1))
+    following.on_click(lambda _: step(+1))
     filt.observe(lambda ch: set_frames(ch["new"]), names="value")
     slider.observe(on_slider, names="value")
     pick.observe(on_pick, names="value")
-    box = W.VBox([W.HBox([filt, slider]), pick, out])
+    box = W.VBox([W.HBox([filt, previous, slider, following]), pick, out])
+    box.add_class("mmn-failure-browser")       # what the browser test looks for
     box.draw = draw                # for tests and scripted use
-    box.controls = {"filter": filt, "slider": slider, "pick": pick, "output": out}
+    box.controls = {"filter": filt, "slider": slider, "pick": pick, "output": out,
+                    "previous": previous, "next": following}
     draw(start)
     return box

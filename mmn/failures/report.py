@@ -72,13 +72,17 @@ def _write_report_files(result: FailureAnalysis, out: Path, examples: int) -> No
           f"({len(result.frames)} frames), checkpoint `{c['checkpoint']}`, top-{c['k']}, estimator "
           f"`{c['estimator']}`. Success at {PAPER_GATE[0]:g} m / {PAPER_GATE[1]:g} deg: "
           f"{s['successes']} of {s['frames']} frames"
-          + (f" ({100 * s['success_rate']:.1f} %)." if s["success_rate"] is not None else "."), "",
+          + (f" ({100 * s['success_rate']:.1f} %)" if s["success_rate"] is not None else "")
+          + (f", of which {s['chance_passes']} chance passes (fewer than {c['rules']['min_explaining']} "
+             f"near-correct pairs among the pose's evidence)."
+             if s.get("chance_passes") is not None else "."), "",
           "## Per class of the 3D keypoint", "", result.table("3d"), f"![per class]({figs['per_class']})", "",
           "## Per class of the SIFT keypoint's pixel", "", result.table("2d"),
           f"![per class 2d]({figs['per_class_2d']})", "",
           "## Failed frames by cause", "",
           "Rules (first that applies; thresholds: " + ", ".join(f"{k_}={v}" for k_, v in c["rules"].items())
-          + f"; RANSAC's budget needs a correct share >= {100 * c['min_inlier_ratio']:.1f} %):", "",
+          + (f"; RANSAC's budget needs a correct share >= {100 * c['min_inlier_ratio']:.1f} %):"
+             if c["min_inlier_ratio"] else "; the vote estimator has no sampling budget):"), "",
           result.cause_table(), "", "Each condition among failed and successful frames:", "",
           format_flag_table(result), f"![causes]({figs['causes']})", "", "## Examples", ""]
     for cause, f, name in ex_files:

@@ -11,13 +11,22 @@ prevalence of e.g. tree-dominated views among failed and successful frames can b
 3. ``flat_walls`` -- fewer than ``min_visible_3d`` 3D keypoints visible in the view (truth) and at
    least ``flat_wall_share`` of the image's SIFT keypoints on facades or windows (the paper's case 2);
    ``few_3d_keypoints`` -- the same shortage without the wall-dominated view;
-4. when the candidates hold too few correct matches for RANSAC -- fewer than ``min_correct``, or a
-   correct share below what the estimator's budget can find (``w_min`` with
-   ``log(1 - confidence) / log(1 - w_min**s) = iterations``, ``s`` the sample size: 3.6 % for the
-   MAGSAC/P3P preset, 25 % for the paper's EPnP with 5000 iterations): ``tree_dominated`` when at
-   least ``tree_share`` of the SIFT keypoints or of the visible 3D keypoints lie on trees (the
-   paper's case 1), else ``descriptor_failure``;
-5. ``ransac_failure`` -- enough correct candidates, yet no pose within the gate.
+4. when the candidates hold too few correct matches for the estimator -- fewer than
+   ``min_correct``, or, for a RANSAC estimator, a correct share below what its budget can find
+   (``w_min`` with ``log(1 - confidence) / log(1 - w_min**s) = iterations``, ``s`` the sample size:
+   3.6 % for the MAGSAC/P3P preset, 25 % for the paper's EPnP with 5000 iterations; the vote
+   estimator has no sampling budget): ``tree_dominated`` when at least ``tree_share`` of the SIFT
+   keypoints or of the visible 3D keypoints lie on trees (the paper's case 1), else
+   ``descriptor_failure``;
+5. ``estimator_failure`` -- enough correct candidates, yet no pose within the gate.
+
+**Chance passes.** A success is judged by its evidence: its inliers and, for the vote estimator,
+the support pairs its pose was verified and refined on. A pair is *correct* when its 3D keypoint
+is in view and truly projects within the truth radius (3 px) of the SIFT keypoint, *near* when
+within ``near_px`` (a neighbouring 3D keypoint on the same window or corner: a coarse match that
+still constrains the pose). A success with fewer than ``min_explaining`` near pairs passed the gate
+by chance -- the priors and wrong matches that happen to agree -- and is flagged ``chance_pass``
+(:data:`SUCCESS_FLAGS`); the summary counts them beside the successes.
 """
 
 from __future__ import annotations
@@ -36,7 +45,10 @@ from ..localize import estimator_config
 #: 0.3-1 m apart; embedding every SIFT patch is the expensive step on a CPU).
 DEFAULT_FRAME_STRIDE = 10
 DEFAULT_K = 5
-DEFAULT_ESTIMATOR = "magsac"
+#: The estimator the demo headlines (gravity-aware pose voting); "magsac" and "epnp" are PnP + RANSAC.
+DEFAULT_ESTIMATOR = "vote"
+#: Estimators that sample minimal sets (their iteration budget bounds the findable inlier share).
+RANSAC_ESTIMATORS = ("epnp", "magsac")
 
 #: Class groups of the report, in order; ``other`` collects sky/unknown labels.
 GROUP_NAMES = tuple(classes.GROUPS) + ("other",)
@@ -53,14 +65,19 @@ CAUSES = {
     "flat_walls": "fewer than min_visible_3d 3D keypoints in view and >= flat_wall_share of the "
                   "SIFT keypoints on facades/windows (the paper's case 2)",
     "few_3d_keypoints": "fewer than min_visible_3d 3D keypoints in view (not wall-dominated)",
-    "tree_dominated": "too few correct candidates for RANSAC and >= tree_share of the SIFT or of "
-                      "the visible 3D keypoints on trees (the paper's case 1)",
-    "descriptor_failure": "enough keypoints, but too few correct candidates in the top-K for RANSAC",
-    "ransac_failure": "enough correct candidates (count and share), yet no pose within the gate",
+    "tree_dominated": "too few correct candidates for the estimator and >= tree_share of the SIFT "
+                      "or of the visible 3D keypoints on trees (the paper's case 1)",
+    "descriptor_failure": "enough keypoints, but too few correct candidates in the top-K for the "
+                          "estimator",
+    "estimator_failure": "enough correct candidates (count and, for RANSAC, share), yet no pose "
+                         "within the gate",
 }
 #: Flags evaluated on every frame (failed or not).
 FLAGS = ("empty_database", "few_patches", "few_3d_keypoints", "wall_dominated", "tree_dominated",
          "few_correct")
+#: Flags of successful frames only.
+SUCCESS_FLAGS = {"chance_pass": "a success with fewer than min_explaining near-correct pairs among its "
+                                "evidence (truth): the gate passed by chance"}
 
 
 def group_index(labels) -> np.ndarray:
@@ -81,13 +98,18 @@ class CauseRules(Config):
     flat_wall_share: float = 0.5
     tree_share: float = 0.4
     min_correct: int = 6
-    use_ransac_budget: bool = True   # also require the correct share RANSAC's budget can find
+    use_ransac_budget: bool = True   # also require the correct share RANSAC's budget can find (RANSAC only)
+    near_px: float = 30.0            # a "near" pair of a success's evidence (~a tenth of a 288-px image)
+    min_explaining: int = 3          # fewer near pairs than this: a chance pass (P3P's minimal sample)
 
 
 def min_inlier_ratio(estimator: str = DEFAULT_ESTIMATOR, **estimator_options) -> float:
     """The smallest inlier share at which the estimator's iteration budget still draws one
-    all-inlier sample with its confidence: ``1 - (1 - c) ** (1 / iterations)`` to the power 1/s."""
+    all-inlier sample with its confidence: ``1 - (1 - c) ** (1 / iterations)`` to the power 1/s.
+    0 for an estimator that does not sample (``vote``)."""
     conf = estimator_config(estimator, **estimator_options)
+    if estimator not in RANSAC_ESTIMATORS:
+        return 0.0
     sample = 3 if estimator == "magsac" else 5
     p = -math.expm1(math.log(1.0 - conf["confidence"]) / float(conf["iterations"]))
     return float(p ** (1.0 / sample))

@@ -25,7 +25,8 @@ from .estimators import (camera_pose_from_pnp, estimate_pose, estimator_config, 
                          FAILURES, MIN_CORRESPONDENCES, pnp_pose_from_camera, PoseResult,
                          PRIOR_ESTIMATORS, ransac_iterations_needed, reprojection_residuals,
                          vote_config)
-from .protocols import (ALL_PROTOCOLS, CROSS_PROTOCOLS, build_correspondences, Correspondences, FrameRecord,
+from .protocols import (ALL_PROTOCOLS, CROSS_PROTOCOLS, build_correspondences, Correspondences,
+                        ESTIMATOR_LINESTYLES, FrameRecord, PROTOCOL_COLORS,
                         HONEST_PROTOCOLS, localize_frame, localize_query, mutual_mask,
                         ORACLE_PROTOCOLS, PROTOCOL_LABELS, PROTOCOLS, random_descriptors,
                         random_topk)
@@ -57,7 +58,7 @@ __all__ = [
     # protocols
     "PROTOCOLS", "ALL_PROTOCOLS", "HONEST_PROTOCOLS", "ORACLE_PROTOCOLS", "PROTOCOL_LABELS",
     "Correspondences", "random_descriptors", "random_topk", "build_correspondences", "FrameRecord",
-    "localize_frame", "localize_query", "mutual_mask",
+    "localize_frame", "localize_query", "mutual_mask", "PROTOCOL_COLORS", "ESTIMATOR_LINESTYLES",
     # summary
     "summarize", "group_records", "success_curve", "plot_success_curves", "TABLE_COLUMNS",
     "format_table",

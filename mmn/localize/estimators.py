@@ -109,7 +109,9 @@ class PoseResult:
     reprojection errors of all input correspondences under that pose (empty when there is none).
     A pose rejected for too few inliers is kept (``success=False``, ``failure="too_few_inliers"``).
     ``iterations_bound`` is the adaptive RANSAC bound implied by the final inlier ratio, capped at
-    the budget (OpenCV does not report how many iterations it ran).
+    the budget (OpenCV does not report how many iterations it ran). ``support_pairs`` (S, 2): for
+    the vote estimator with a verifier, the (patch, 3D point) pairs of the whole query that scored
+    for the pose (what the pose was refined on, beyond the candidates); None otherwise.
     """
 
     success: bool
@@ -122,6 +124,7 @@ class PoseResult:
     residuals_px: np.ndarray = field(default_factory=lambda: np.zeros(0))
     time_s: float = 0.0
     iterations_bound: float | None = None
+    support_pairs: np.ndarray | None = None
 
     @property
     def num_inliers(self) -> int:
@@ -282,7 +285,7 @@ def _estimate_vote(p2, p3, K, conf, prior, patch_ids, point_ids, t0, fail) -> Po
     T = r.T_image_world
     result = PoseResult(r.failure is None, "vote", n, failure=r.failure, reason=r.reason, T_image_world=T,
                         inliers=r.inliers, residuals_px=reprojection_residuals(T, p2, p3, K),
-                        iterations_bound=float(r.hypotheses))
+                        iterations_bound=float(r.hypotheses), support_pairs=r.support_pairs)
     result.time_s = time.perf_counter() - t0
     return result
 

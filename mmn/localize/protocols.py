@@ -51,6 +51,13 @@ PROTOCOL_LABELS = {
     "cross_prior": "priors only, in another drive's map (the floor)",
 }
 
+#: One colour per protocol in every figure of the kit (the notebooks and the demo), and one line
+#: style per estimator, so a protocol keeps its colour from figure to figure.
+PROTOCOL_COLORS = {"honest": "tab:blue", "paper": "tab:orange", "oracle": "tab:green",
+                   "random": "0.55", "prior": "black", "sift_map": "tab:purple",
+                   "cross_honest": "tab:cyan", "cross_random": "0.75", "cross_prior": "0.35"}
+ESTIMATOR_LINESTYLES = {"vote": "-", "magsac": "--", "epnp": ":"}
+
 
 @dataclass
 class Correspondences:

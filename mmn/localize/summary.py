@@ -12,7 +12,7 @@ import numpy as np
 from ..errors import ConfigError
 from .accuracy import AUTHORS_EULER_GATE_RAD, GATES, PAPER_GATE, within_gate
 from .estimators import MIN_CORRESPONDENCES
-from .protocols import FrameRecord, ORACLE_PROTOCOLS
+from .protocols import ESTIMATOR_LINESTYLES, FrameRecord, ORACLE_PROTOCOLS, PROTOCOL_COLORS
 
 
 def _records(records: Iterable) -> list[FrameRecord]:
@@ -176,6 +176,8 @@ def plot_success_curves(records_by_label: Mapping[str, Iterable], t_max_m: float
 
     Returns the matplotlib figure. The translation panel also requires rotation <= 45 deg and the
     rotation panel translation <= 10 m (the paper's gate), as its Fig. 8 counts localised frames.
+    A line of one protocol takes its colour (:data:`PROTOCOL_COLORS`) and of one estimator its line
+    style (:data:`ESTIMATOR_LINESTYLES`), so every figure draws a protocol alike.
     """
     import matplotlib.pyplot as plt
 
@@ -187,8 +189,13 @@ def plot_success_curves(records_by_label: Mapping[str, Iterable], t_max_m: float
     r_thr = np.linspace(0, r_max_deg, 181)
     for label, recs in records_by_label.items():
         recs = _records(recs)
-        axes[0].plot(t_thr, success_curve(recs, t_thr, "t", r_gate_deg=PAPER_GATE[1]), label=label)
-        axes[1].plot(r_thr, success_curve(recs, r_thr, "r", t_gate_m=PAPER_GATE[0]), label=label)
+        style = {}
+        if recs and len({r.protocol for r in recs}) == 1:        # the protocol's colour, everywhere
+            style["color"] = PROTOCOL_COLORS.get(recs[0].protocol)
+        if recs and len({r.estimator for r in recs}) == 1:
+            style["ls"] = ESTIMATOR_LINESTYLES.get(recs[0].estimator, "-")
+        axes[0].plot(t_thr, success_curve(recs, t_thr, "t", r_gate_deg=PAPER_GATE[1]), label=label, **style)
+        axes[1].plot(r_thr, success_curve(recs, r_thr, "r", t_gate_m=PAPER_GATE[0]), label=label, **style)
     axes[0].set(xlabel="translation error threshold (m)", ylabel="ratio of localised frames",
                 ylim=(0, 1), xlim=(0, t_max_m))
     axes[1].set(xlabel="rotation error threshold (deg)", ylim=(0, 1), xlim=(0, r_max_deg))
