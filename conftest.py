@@ -10,6 +10,14 @@ os.environ.setdefault("MMN_PRESET", "tiny")
 os.environ.setdefault("MMN_PROGRESS", "0")
 os.environ.setdefault("PYTHONHASHSEED", "0")
 
+# Under pytest-xdist the cores are shared by the workers, and so by every notebook kernel and command
+# line a worker starts: each gets its share of threads through the environment it inherits. (A
+# kernel training with 2 OpenMP threads beside a busy worker on 2 cores ran 20x slower than with 1.)
+if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):
+    _share = str(max(1, (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"])))
+    for _name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MMN_THREADS"):
+        os.environ[_name] = _share
+
 
 # A skipped test checks nothing. In CI (CI=true) every skip fails the run, with its reason, unless
 # MMN_ALLOW_SKIPS=1 says that a missing optional capability is expected on that machine.

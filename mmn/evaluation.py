@@ -39,7 +39,7 @@ from .inputs import add_input_arguments, limit_threads
 from .localize import (ALL_PROTOCOLS, build_sift_map, CROSS_PROTOCOLS, CrossTraversal, CrossTraversalConfig,
                        DEFAULT_IMU_TILT_SIGMA_DEG, estimator_config, format_table, FrameRecord,
                        get_settings, group_records, LocalizationSettings, localize_cross_plan, localize_test_query,
-                       plot_success_curves, PRIOR_ESTIMATORS, rig_camera_height,
+                       plot_success_curves, PRIOR_ESTIMATORS, mapping_camera_height,
                        SiftMapConfig, submap_ground, summarize, VoteContext)
 from .localize.sift_map import find_sift_map_likelihood
 from .pose_voting import checkpoint_likelihood, MatchLikelihood
@@ -246,10 +246,8 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
     elif sift_likelihood is not None and not hasattr(sift_likelihood, "log_lr"):
         sift_likelihood = MatchLikelihood.load(sift_likelihood)
     if use_vote:
-        test_run = info_ds.meta["world"].get("test_run")
-        mapping_runs = [r for r in info_ds.meta["world"]["runs"] if r not in {u[0] for u in units}] or \
-            [r for r in info_ds.meta["world"]["runs"] if r != test_run]
-        camera_height = rig_camera_height(info_ds.world_path, mapping_runs)
+        camera_height, mapping_runs = mapping_camera_height(info_ds.world_path, info_ds.meta["world"],
+                                                            [u[0] for u in units])
         vote_info = {"camera_height_m": camera_height, "camera_height_from": mapping_runs[:1],
                      "gravity": "the query's INS roll and pitch (no heading, no position)",
                      "verification": _verification(likelihood, sift_likelihood),

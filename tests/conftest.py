@@ -15,11 +15,12 @@ from mmn.errors import MMNWarning
 # tests ask for bf16 and for "auto" explicitly.
 os.environ.setdefault("MMN_PRECISION", "fp32")
 
-# Under pytest-xdist the cores are shared by the workers: each worker's torch gets its share.
-if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):
+# Under pytest-xdist each worker's torch gets its share of the cores (the repository's conftest.py
+# puts the share in the environment, for the processes the worker starts; torch may be loaded already).
+if os.environ.get("OMP_NUM_THREADS") and os.environ.get("PYTEST_XDIST_WORKER_COUNT"):
     import torch
 
-    torch.set_num_threads(max(1, (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"])))
+    torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
 
 
 @pytest.fixture(scope="session")

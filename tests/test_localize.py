@@ -665,3 +665,25 @@ def test_success_curves_keep_one_colour_per_protocol_and_one_style_per_estimator
         plt.close(fig)
     assert len(set(L.PROTOCOL_COLORS.values())) == len(L.PROTOCOL_COLORS)
     assert set(L.PROTOCOL_COLORS) >= set(L.ALL_PROTOCOLS)
+
+
+def test_mapping_runs_never_include_the_localised_traversals():
+    """The rig's constants (camera height) come from other drives: the evaluated runs are never
+    among the mapping runs, and when every run is evaluated the held-out one is left out."""
+    meta = {"runs": ["a", "b", "c", "held"], "test_run": "held"}
+    assert L.mapping_runs_of(meta, ["held"]) == ["a", "b", "c"]
+    assert L.mapping_runs_of(meta, ["b", "held"]) == ["a", "c"]
+    assert L.mapping_runs_of(meta, ["a", "b", "c", "held"]) == ["a", "b", "c"]
+
+
+def test_mapping_camera_height_is_measured_on_another_drive(tiny_world_dataset):
+    from mmn.dataset import DatasetInfo
+
+    info = DatasetInfo(tiny_world_dataset)
+    test_run = info.meta["world"]["test_run"]
+    height, runs = L.mapping_camera_height(info.world_path, info.meta["world"], [test_run])
+    assert test_run not in runs and height == L.rig_camera_height(info.world_path, runs)
+    from mmn.world.config import DriveConfig
+
+    # the mono cameras sit a few tens of centimetres from the vehicle origin the world drives at
+    assert abs(height - DriveConfig().vehicle_height_m) < 0.5

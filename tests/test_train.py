@@ -310,13 +310,14 @@ def test_vgg_weights_are_used_and_recorded(tmp_path):
     path = tmp_path / "vgg16.pth"
     torch.save(state, path)
     small = configs.get("model", "paper").replace(patch_size=32, num_points=32, input_tnet=False, feature_tnet=False)
-    old = configs.get("model", "paper")
+    paper = configs.entry("model", "paper")
     configs.register("model", "paper", small)  # the paper's VGG widths at a size CI can afford
     try:
         res = T.train(_config(tmp_path / "vgg", preset="paper", vgg_weights=str(path), max_steps=1, batch_size=2),
                       dataset=_data(8, num_points=32), val_set=False)
     finally:
-        configs.register("model", "paper", old)
+        # the very entry back, description and all (later tests in this process read it)
+        configs._REGISTRY["model"]["paper"] = paper
     model, ckpt = C.load_checkpoint(tmp_path / "vgg" / "last.pt")
     assert ckpt["model_config"]["input_norm"] == "torchvision" == model.image_branch.input_norm
     assert ckpt["model_config"]["image_weights"] == "vgg16.pth"

@@ -51,7 +51,7 @@ from ..lidar_map import load_map
 from ..localize import (build_correspondences, DEFAULT_IMU_TILT_SIGMA_DEG, DEFAULT_SETTINGS,
                         estimate_pose, estimator_config, FrameRecord, get_settings, mutual_mask,
                         PAPER_GATE, pnp_pose_from_camera, pose_errors, PRIOR_ESTIMATORS,
-                        rig_camera_height, submap_ground, summarize, VoteContext)
+                        mapping_camera_height, submap_ground, summarize, VoteContext)
 from ..pose_voting import checkpoint_likelihood, MatchLikelihood
 from ..retrieval import embed_test_data, top_k
 from ..utils import derive_seed, progress
@@ -232,7 +232,7 @@ class FrameAnalysis:
         lines = [f"[{self.index}] {self.image_id}  (submap {self.submap})",
                  f"  {'SUCCESS' if self.success else 'FAILED'} ({r.status}{', ' + r.failure if r.failure else ''}): "
                  f"{err}, {r.num_inliers} inliers"
-                 + ("" if self.correct is None else f" ({int((self.inlier & self.correct).sum())} correct)")
+                 + ("" if self.num_correct_inliers is None else f" ({self.num_correct_inliers} correct)")
                  + ("" if self.support_pairs is None else f", verified on {len(self.support_pairs)} patches")
                  + ("" if self.evidence_near is None else
                     f"; evidence {self.evidence} pairs: {self.evidence_exact} correct (3 px), "
@@ -707,10 +707,8 @@ def analyze(dataset, checkpoint=None, *, model=None, descriptors: Iterable | Non
             likelihood = checkpoint_likelihood(checkpoint, model) if checkpoint is not None else None
         elif likelihood is not None and not hasattr(likelihood, "log_lr"):
             likelihood = MatchLikelihood.load(likelihood)
-        evaluated = {sd.run for sd in submaps}
-        mapping_runs = [r for r in info.meta["world"]["runs"] if r not in evaluated] or \
-            [r for r in info.meta["world"]["runs"] if r != info.meta["world"].get("test_run")]
-        camera_height = rig_camera_height(info.world_path, mapping_runs)
+        camera_height, mapping_runs = mapping_camera_height(info.world_path, info.meta["world"],
+                                                            [sd.run for sd in submaps])
         vote_info = {"camera_height_m": camera_height, "camera_height_from": mapping_runs[:1],
                      "imu_tilt_sigma_deg": float(imu_tilt_sigma_deg),
                      "likelihood": None if likelihood is None else likelihood.source,

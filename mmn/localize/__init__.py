@@ -36,7 +36,8 @@ from .summary import (format_table, group_records, plot_success_curves, success_
 from .settings import DEFAULT_SETTINGS, get_settings, LocalizationSettings
 from .sift_map import (build_sift_map, find_sift_map_likelihood, query_sift_descriptors, sift_map_distances,
                        sift_map_quantiles, sift_map_topk, SiftMap, SiftMapConfig)
-from .queries import DEFAULT_IMU_TILT_SIGMA_DEG, localize_test_query, rig_camera_height, submap_ground, VoteContext
+from .queries import (DEFAULT_IMU_TILT_SIGMA_DEG, localize_test_query, mapping_camera_height, mapping_runs_of,
+                      rig_camera_height, submap_ground, VoteContext)
 from .cross import (choose_submap, CrossPlan, CrossTraversal, CrossTraversalConfig, localize_cross_plan,
                     map_database, MapSubmap, MapTraversal, position_prior, retarget_query)
 from .synthetic import (synthetic_camera_pose, synthetic_correspondences, SYNTHETIC_IMAGE_SIZE,
@@ -68,7 +69,8 @@ __all__ = [
     "SiftMap", "SiftMapConfig", "query_sift_descriptors", "build_sift_map", "sift_map_topk",
     "sift_map_distances", "sift_map_quantiles", "find_sift_map_likelihood",
     # queries
-    "localize_test_query", "VoteContext", "submap_ground", "rig_camera_height",
+    "localize_test_query", "VoteContext", "submap_ground", "rig_camera_height", "mapping_camera_height",
+    "mapping_runs_of",
     # synthetic
     "SYNTHETIC_K", "SYNTHETIC_IMAGE_SIZE", "synthetic_camera_pose", "synthetic_visible_points",
     "synthetic_correspondences", "SyntheticQuery", "synthetic_query",

@@ -1,6 +1,7 @@
 """One test query of a dataset through every protocol and estimator (:func:`localize_test_query`,
 what :func:`mmn.evaluation.evaluate` runs per frame), and what the ``vote`` estimator needs about a
-test submap: :class:`VoteContext`, :func:`submap_ground`, :func:`rig_camera_height`.
+test submap: :class:`VoteContext`, :func:`submap_ground`, :func:`rig_camera_height`,
+:func:`mapping_camera_height`.
 """
 
 from __future__ import annotations
@@ -176,6 +177,31 @@ def submap_ground(world_path, run: str, submap: int):
         raise DataFormatError(f"submap {submap} has no ground points (the vote estimator needs them)",
                               lmap.path / "index.json")
     return GroundModel.from_points(sm.ground_points, sm.up, source=str(lmap.path))
+
+
+def mapping_runs_of(world_meta: dict, evaluated_runs) -> list[str]:
+    """The traversals a localisation may learn its rig constants from: every run of the dataset's
+    world that is not being evaluated (or, when every run is, every run but the held-out one).
+
+    Args:
+        world_meta: the dataset's ``meta["world"]`` (``runs``, ``test_run``).
+        evaluated_runs: the runs whose queries are localised.
+    """
+    evaluated = set(evaluated_runs)
+    runs = list(world_meta["runs"])
+    return [r for r in runs if r not in evaluated] or [r for r in runs if r != world_meta.get("test_run")]
+
+
+def mapping_camera_height(world_path, world_meta: dict, evaluated_runs) -> tuple[float, list[str]]:
+    """The rig's camera height above the ground, measured on the mapping traversals
+    (:func:`mapping_runs_of`), never on the traversals being localised.
+
+    Returns:
+        ``(height_m, runs)``: the height and the mapping runs it may come from (the first ones
+        :func:`rig_camera_height` finds usable).
+    """
+    runs = mapping_runs_of(world_meta, evaluated_runs)
+    return rig_camera_height(world_path, runs), runs
 
 
 def rig_camera_height(world_path, runs: Sequence[str], max_submaps: int = 2) -> float:
