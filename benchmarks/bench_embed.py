@@ -1,6 +1,6 @@
 """Test-time embedding throughput: patches and volumes per second, with and without the inference
-copy that :meth:`mmn.network.MatchNet.embed_patches` uses (batch norm folded into the convolutions,
-channels-last memory, ``torch.inference_mode``).
+copies that :meth:`mmn.network.MatchNet.embed_patches` and ``embed_volumes`` use (batch norm folded
+into the convolutions and linear layers, channels-last memory for patches, ``torch.inference_mode``).
 
     python benchmarks/bench_embed.py                       # the shipped checkpoint, 2 threads
     python benchmarks/bench_embed.py --checkpoint runs/matchnet/best.pt --threads 1 --n 512
@@ -9,7 +9,7 @@ Embedding every SIFT patch of every query image is the largest single cost of ``
 and notebooks 05-07 on a CPU, so this is the number that bounds them. Inputs are random (uint8
 patches of the dataset's 128x128 size, Gaussian volumes): the network's cost does not depend on the
 content. Prints one line per variant and the largest difference between the two patch variants'
-descriptors (float rounding only).
+descriptors, and of the two volume variants' (float rounding only).
 """
 
 from __future__ import annotations
@@ -50,11 +50,11 @@ def main(argv=None) -> int:
     patches = g.integers(0, 256, (a.n, 3, size, size), dtype=np.uint8)
     volumes = g.standard_normal((2 * a.n, model.config.num_points, 3)).astype(np.float32)
 
-    def plain(d, bs):
+    def plain(d, bs, branch=model.image_branch):
         out = []
         with torch.no_grad():
             for s in range(0, len(d), bs):
-                out.append(model.image_branch(torch.from_numpy(d[s:s + bs])).numpy())
+                out.append(branch(torch.from_numpy(d[s:s + bs])).numpy())
         return np.concatenate(out)
 
     print(f"checkpoint preset {model.config.preset}: patches {size}x{size} -> {model.config.patch_size}, "
@@ -66,8 +66,11 @@ def main(argv=None) -> int:
                            a.repeats)
     print(f"  patches, embed_patches (folded BN, channels-last): {r_fast:7.0f} /s   "
           f"({r_fast / r_plain:.2f}x; max |difference| {np.abs(d_fast - d_plain).max():.1e})")
-    r_vol, _ = _rate(lambda d, bs: model.embed_volumes(d, batch_size=bs), volumes, a.batch_size, a.repeats)
-    print(f"  volumes, embed_volumes:                           {r_vol:7.0f} /s")
+    r_vol_plain, v_plain = _rate(lambda d, bs: plain(d, bs, model.point_branch), volumes, a.batch_size, a.repeats)
+    print(f"  volumes, the branch as trained (batch norm):        {r_vol_plain:7.0f} /s")
+    r_vol, v_fast = _rate(lambda d, bs: model.embed_volumes(d, batch_size=bs), volumes, a.batch_size, a.repeats)
+    print(f"  volumes, embed_volumes (folded BN):                {r_vol:7.0f} /s   "
+          f"({r_vol / r_vol_plain:.2f}x; max |difference| {np.abs(v_fast - v_plain).max():.1e})")
     return 0
 
 

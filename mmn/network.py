@@ -420,9 +420,13 @@ class MatchNet(nn.Module):
     @torch.no_grad()
     def embed_volumes(self, volumes, batch_size: int = 256, progress: bool = False,
                       precision: str = "fp32") -> np.ndarray:
-        """Descriptors (n, D) float32 of volumes (n, N, 3) float32 (numpy or torch), eval mode;
-        ``precision`` as for :meth:`embed_patches`."""
-        return self._embed(self.point_branch, volumes, batch_size, progress, "volumes", precision=precision)
+        """Descriptors (n, D) float32 of volumes (n, N, 3) float32 (numpy or torch), eval mode.
+
+        Runs an inference copy of the point branch (:func:`fold_batch_norm`): the same descriptors to
+        float rounding, faster on a CPU (``benchmarks/bench_embed.py``); ``precision`` as for
+        :meth:`embed_patches`."""
+        return self._embed(fold_batch_norm(self.point_branch), volumes, batch_size, progress, "volumes",
+                           precision=precision)
 
     def _embed(self, branch: nn.Module, data, batch_size: int, progress: bool, what: str,
                channels_last: bool = False, precision: str = "fp32") -> np.ndarray:
@@ -445,22 +449,56 @@ class MatchNet(nn.Module):
         return out
 
 
-def fold_batch_norm(branch: "ImageBranch") -> "ImageBranch":
-    """An eval-mode copy of an image branch with each convolution's batch norm folded into it.
+def fold_batch_norm(branch: "ImageBranch | PointBranch") -> "ImageBranch | PointBranch":
+    """An eval-mode copy of a branch with each batch norm folded into the layer before it.
 
-    At inference a batch norm is an affine map per channel, so conv + BN is one convolution with
-    rescaled weights and a bias: fewer passes over the feature maps, same outputs to float
-    rounding. The branch itself is left untouched (training goes on with its batch norms)."""
+    At inference a batch norm is an affine map per channel, so conv + BN (image branch) or linear +
+    BN (the point branch's shared MLPs, T-Nets and FC layers) is one layer with rescaled weights and
+    a bias: fewer passes over the features, the same outputs to float rounding. The branch itself is
+    left untouched (training goes on with its batch norms).
+
+    Example:
+        >>> model = build_model("tiny")
+        >>> fold_batch_norm(model.point_branch).mlp1.norms is None
+        True
+    """
     import copy
 
     from torch.nn.utils.fusion import fuse_conv_bn_eval
 
     folded = copy.deepcopy(branch).eval()
-    if folded.conv_norms is not None:
+    if isinstance(folded, PointBranch):
+        _fold_point_branch(folded)
+    elif folded.conv_norms is not None:
         for name in list(folded.convs.keys()):
             folded.convs[name] = fuse_conv_bn_eval(folded.convs[name], folded.conv_norms[name])
             folded.conv_norms[name] = nn.Identity()
     return folded
+
+
+def _fold_point_branch(branch: "PointBranch") -> None:
+    """Fold, in place, every batch norm of an eval-mode point branch (or T-Net) into its linear layer."""
+    from torch.nn.utils.fusion import fuse_linear_bn_eval
+
+    def fold_mlp(mlp: SharedMLP) -> None:
+        if mlp.norms is not None:
+            for i, norm in enumerate(mlp.norms):
+                mlp.layers[i] = fuse_linear_bn_eval(mlp.layers[i], norm)
+            mlp.norms = None
+
+    def fold_heads(module, pairs) -> None:
+        for fc, bn in pairs:
+            if getattr(module, bn) is not None:
+                setattr(module, fc, fuse_linear_bn_eval(getattr(module, fc), getattr(module, bn)))
+                setattr(module, bn, None)
+
+    fold_mlp(branch.mlp1)
+    fold_mlp(branch.mlp2)
+    fold_heads(branch, [("fc1", "bn1"), ("fc2", "bn2")])
+    for tnet in (branch.input_tnet, branch.feature_tnet):
+        if tnet is not None:
+            fold_mlp(tnet.mlp)
+            fold_heads(tnet, [("fc1", "bn1"), ("fc2", "bn2")])
 
 
 def build_model(config: ModelConfig | str | dict = "paper") -> MatchNet:

@@ -288,6 +288,33 @@ def test_embed_patches_folds_batch_norm_without_changing_the_descriptors():
     assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
 
 
+def test_embed_volumes_folds_batch_norm_without_changing_the_descriptors():
+    """embed_volumes runs a copy of the point branch with every batch norm (shared MLPs, both
+    T-Nets, the FC heads) folded into its linear layer: the descriptors equal the branch's own
+    eval-mode output, and the model is untouched."""
+    cfg = configs.get("model", "cpu")
+    assert cfg.input_tnet and cfg.feature_tnet and cfg.batch_norm
+    torch.manual_seed(0)
+    model = MatchNet(cfg)
+    g = torch.Generator().manual_seed(1)
+    norms = [m for m in model.point_branch.modules() if isinstance(m, torch.nn.BatchNorm1d)]
+    for bn in norms:                                      # non-trivial statistics, as after training
+        bn.running_mean.uniform_(-0.5, 0.5, generator=g)
+        bn.running_var.uniform_(0.5, 2.0, generator=g)
+        bn.weight.data.uniform_(0.5, 1.5, generator=g)
+        bn.bias.data.uniform_(-0.2, 0.2, generator=g)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    vols = _volumes(7, cfg.num_points)
+    with torch.no_grad():
+        reference = model.point_branch.eval()(vols).numpy()
+    fast = model.embed_volumes(vols.numpy(), batch_size=3)
+    np.testing.assert_allclose(fast, reference, atol=1e-5)
+    folded = network.fold_batch_norm(model.point_branch)
+    assert not any(isinstance(m, torch.nn.BatchNorm1d) for m in folded.modules())
+    assert len(norms) == 2 + 3 + 2 + 2 * 5             # mlp1 2, mlp2 3, heads 2, each T-Net 3 + 2
+    assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
+
+
 def test_config_validation():
     with pytest.raises(ConfigError):
         ModelConfig(patch_size=100)
