@@ -30,6 +30,7 @@ Example:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -64,6 +65,8 @@ def run_arm(name, places, traversals, args, descriptor_dim=None) -> dict:
                          descriptor_dim=descriptor_dim, resume=(out / "last.pt").exists(), num_workers=args.num_workers,
                          progress=not args.no_progress)
     result = train(config, command=config.command_line())
+    # the table's command makes the arm from scratch (the study adds --resume to continue one)
+    command = dataclasses.replace(config, resume=False).command_line()
     best = result.metrics.get("best") or {}
     model, _ = load_checkpoint(result.best_checkpoint)
     curve = recall_curve(embed_test_data(model, args.dataset, frame_stride=args.frame_stride,
@@ -82,7 +85,7 @@ def run_arm(name, places, traversals, args, descriptor_dim=None) -> dict:
         "best_epoch": best.get("epoch"),
         "val_recall@1": best.get("recall@1"), "val_recall@5": best.get("recall@5"),
         "val_chance@5": best.get("chance@5"),
-        "heldout": curve, "command": config.command_line(),
+        "heldout": curve, "command": command, "resumed": bool(config.resume),
         "frame_stride": args.frame_stride,
     }
     write_json_atomic(done, record)

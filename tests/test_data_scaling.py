@@ -42,6 +42,9 @@ def test_an_arm_trains_on_its_share_resumes_and_is_not_retrained(tiny_world_data
     assert S.main(argv + ["--steps", "4"]) == 0                          # the same run, continued
     longer = json.loads((out / "places-1of2" / "heldout-4.json").read_text())
     assert longer["steps"] == 4 and (out / "places-1of2" / "heldout-2.json").exists()
+    # the table records the command that makes the arm from scratch, and that it was resumed
+    assert rec["resumed"] is False and longer["resumed"] is True
+    assert "--resume" not in longer["command"] and longer["command"] == rec["command"].replace("--epochs 1", "--epochs 2")
     printed = capsys.readouterr().out
     assert "places-1/2" in printed and "chance" in printed
 
