@@ -115,8 +115,8 @@ def run_demo(preset: str = DEFAULT_PRESET, seed: int = 0, out=None, checkpoint=N
     if any(e in L.PRIOR_ESTIMATORS for e in estimators):
         likelihood = checkpoint_likelihood(ckpt, model)
         log(f"[demo] vote estimator: match likelihood {likelihood_path(ckpt)}" if likelihood is not None else
-            f"[demo] vote estimator: no match likelihood beside the checkpoint (python -m mmn calibrate "
-            f"fits one); verifying by inlier count")
+            "[demo] vote estimator: no match likelihood beside the checkpoint (python -m mmn calibrate "
+            "fits one); verifying by inlier count")
         sift_lik = L.find_sift_map_likelihood(info.root)
         log(f"[demo] vote estimator, SIFT map baseline: its own match likelihood, fitted on "
             f"{Path(sift_lik.source.get('world', '?')).name}'s validation slice" if sift_lik is not None else

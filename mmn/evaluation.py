@@ -642,8 +642,8 @@ def compare_dimensions(checkpoints: Mapping[int, Any], dataset_root, *, traversa
 
 def format_dimension_table(rows: Mapping[int, dict], protocol: str = "honest") -> str:
     """Markdown table like the paper's Table II for one protocol, recall beside it."""
-    lines = [f"| D | Test frames | Success frames | Success | Avg inliers | Avg T err (m) | "
-             f"Avg R err (deg) | recall@1 | recall@5 | recall@10 |",
+    lines = ["| D | Test frames | Success frames | Success | Avg inliers | Avg T err (m) | "
+             "Avg R err (deg) | recall@1 | recall@5 | recall@10 |",
              "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     f = lambda v, fmt: "–" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, fmt)  # noqa: E731
     for D, row in rows.items():

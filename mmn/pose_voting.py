@@ -467,7 +467,6 @@ def vote_pose(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, gravity
     cos, sin = np.cos(th)[None], np.sin(th)[None]
     dx = a[:, :1] * cos - a[:, 1:2] * sin                              # (N, T)
     dy = a[:, :1] * sin + a[:, 1:2] * cos
-    dz = a[:, 2:3]
     usable = np.abs(a[:, 2]) >= math.sin(math.radians(cfg.min_elevation_deg))
     h_all = ground.height[np.isfinite(ground.height)]
     h_cam = float(np.median(h_all)) + camera_height_m if len(h_all) else camera_height_m
