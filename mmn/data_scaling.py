@@ -106,7 +106,7 @@ def print_table(records) -> None:
     for r in records:
         h = r["heldout"]
         rec = dict(zip(h["ks"], h["recall"]))
-        print(f"{r['arm']:<14}{r['places']:>7}{r['traversals']:>5}{r.get('descriptor_dim') or 128:>5}{r['pairs']:>7}{r['volumes']:>8}"
+        print(f"{r['arm']:<14}{r['places']:>7}{r['traversals']:>5}{_descriptor_dim(r):>5}{r['pairs']:>7}{r['volumes']:>8}"
               f"{r['steps']:>6}  {r['val_recall@1']:>7.3f}{r['val_recall@5']:>8.3f}  "
               f"{rec.get(1, float('nan')):>8.4f}{rec.get(5, float('nan')):>9.4f}"
               f"{rec.get(10, float('nan')):>10.4f}{h['median_rank']:>9.0f}")
@@ -117,12 +117,16 @@ def print_table(records) -> None:
               f"r@5 {ch.get(5, float('nan')):.4f}; validation chance@5 {records[0]['val_chance@5']:.3f}")
 
 
+def _descriptor_dim(record) -> int:
+    """An arm's D; records written before D was recorded are the cpu preset's D = 128."""
+    return record.get("descriptor_dim") or 128
+
+
 def dimension_rows(records) -> list[dict]:
     """The study's rows that differ only in the descriptor size D (the ``all`` arm and the ``dim-``
-    arms), sorted by D: the paper's Table II at the study's budget. Records written before D was
-    recorded count as the cpu preset's D = 128."""
+    arms), sorted by D: the paper's Table II at the study's budget."""
     rows = [r for r in records if r["arm"] == "all" or r["arm"].startswith("dim-")]
-    return sorted(rows, key=lambda r: r.get("descriptor_dim") or 128)
+    return sorted(rows, key=_descriptor_dim)
 
 
 def format_dimension_rows(records, markdown: bool = True) -> str:
@@ -133,7 +137,7 @@ def format_dimension_rows(records, markdown: bool = True) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---:|" * len(head)] if markdown else ["  ".join(head)]
     for r in rows:
         rec = dict(zip(r["heldout"]["ks"], r["heldout"]["recall"]))
-        cells = [str(r.get("descriptor_dim") or 128), str(r["steps"]), f"{r['val_recall@1']:.3f}",
+        cells = [str(_descriptor_dim(r)), str(r["steps"]), f"{r['val_recall@1']:.3f}",
                  f"{r['val_recall@5']:.3f}", f"{rec.get(1, float('nan')):.4f}", f"{rec.get(5, float('nan')):.4f}",
                  f"{rec.get(10, float('nan')):.4f}", f"{r['heldout']['median_rank']:.0f}"]
         lines.append("| " + " | ".join(cells) + " |" if markdown else "  ".join(cells))

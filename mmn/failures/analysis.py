@@ -210,7 +210,6 @@ class FrameAnalysis:
     def num_correct_inliers(self) -> int | None:
         return None if self.correct is None else int((self.inlier & self.correct).sum())
 
-
     def to_dict(self) -> dict[str, Any]:
         keys = ("index", "image_id", "run", "submap", "camera", "timestamp", "num_patches",
                 "num_volumes", "num_visible_3d", "share_2d", "share_3d", "num_candidates",

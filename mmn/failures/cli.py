@@ -10,6 +10,7 @@ from pathlib import Path
 from .. import configs
 from ..dataset import dataset_from_args
 from ..inputs import add_input_arguments
+from ..localize import ESTIMATORS
 from .rules import DEFAULT_ESTIMATOR, DEFAULT_FRAME_STRIDE
 from .analysis import analyze
 from .report import write_report
@@ -33,7 +34,7 @@ def main(argv=None, prog=None) -> int:
                         "plain top-K with the estimator's options")
     p.add_argument("--settings", dest="settings", help=argparse.SUPPRESS)   # the name before
     p.add_argument("--k", type=int, default=None, help="candidates per patch (default: the settings')")
-    p.add_argument("--estimator", default=DEFAULT_ESTIMATOR, choices=("vote", "magsac", "epnp"),
+    p.add_argument("--estimator", default=DEFAULT_ESTIMATOR, choices=tuple(ESTIMATORS),
                    help=f"pose estimator ({DEFAULT_ESTIMATOR}: gravity-aware pose voting, the demo's; "
                         "magsac/epnp: PnP + RANSAC)")
     p.add_argument("--cache-dir", default="default",

@@ -47,8 +47,6 @@ DEFAULT_FRAME_STRIDE = 10
 DEFAULT_K = 5
 #: The estimator the demo headlines (gravity-aware pose voting); "magsac" and "epnp" are PnP + RANSAC.
 DEFAULT_ESTIMATOR = "vote"
-#: Estimators that sample minimal sets (their iteration budget bounds the findable inlier share).
-RANSAC_ESTIMATORS = ("epnp", "magsac")
 
 #: Class groups of the report, in order; ``other`` collects sky/unknown labels.
 GROUP_NAMES = tuple(classes.GROUPS) + ("other",)
@@ -108,7 +106,7 @@ def min_inlier_ratio(estimator: str = DEFAULT_ESTIMATOR, **estimator_options) ->
     all-inlier sample with its confidence: ``1 - (1 - c) ** (1 / iterations)`` to the power 1/s.
     0 for an estimator that does not sample (``vote``)."""
     conf = estimator_config(estimator, **estimator_options)
-    if estimator not in RANSAC_ESTIMATORS:
+    if "iterations" not in conf:           # it does not sample minimal sets: no budget bounds it
         return 0.0
     sample = 3 if estimator == "magsac" else 5
     p = -math.expm1(math.log(1.0 - conf["confidence"]) / float(conf["iterations"]))
