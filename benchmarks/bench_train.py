@@ -1,4 +1,4 @@
-"""Training throughput of 2D3D-MatchNet per preset (forward + backward + Adam, fp32) and the share of
+"""Training throughput of 2D3D-MatchNet per preset (forward + backward + Adam) and the share of
 step time spent waiting for data, on the built-in synthetic set and on real prepared datasets.
 
     python benchmarks/bench_train.py                 # tiny and cpu, 2 threads, 0 and 1 loader workers,
@@ -6,6 +6,12 @@ step time spent waiting for data, on the built-in synthetic set and on real prep
     python benchmarks/bench_train.py --paper         # also the paper preset (slow on a CPU)
     python benchmarks/bench_train.py --presets cpu --steps 30 --workers 1
     python benchmarks/bench_train.py --data ~/.cache/mmn/worlds/small-seed0/dataset --workers 0 1
+    python benchmarks/bench_train.py --precision fp32    # as training would on a CPU without bf16 units
+
+The precision is the trainer's (``--precision auto``: bf16 autocast on CPUs with AMX bf16 units,
+fp32 elsewhere; :mod:`mmn.precision`); the header says which one ran. Faster steps leave less time
+to hide the loading in, so the data-wait share is worth reading at the precision training uses.
+``benchmarks/bench_precision.py`` compares the two precisions in one run.
 
 Columns: median step time; triplets per second and per minute from it; per minute from the total
 time and from the fastest step; the share of step time spent waiting for the next batch.
@@ -38,6 +44,7 @@ import numpy as np
 import torch
 
 from mmn import configs
+from mmn.precision import PRECISIONS, resolve_precision
 from mmn.synthetic_triplets import SyntheticTriplets
 from mmn.train import TrainConfig, train
 from mmn.utils import data_root
@@ -52,14 +59,15 @@ def make_dataset(source: str, num_points: int, min_items: int):
     return TripletDataset(source, split="train", num_points=num_points, seed=0)
 
 
-def bench(preset: str, batch_size: int, steps: int, warmup: int, workers: int, source: str = "synthetic") -> dict:
+def bench(preset: str, batch_size: int, steps: int, warmup: int, workers: int, source: str = "synthetic",
+          precision: str = "auto") -> dict:
     cfg_model = configs.get("model", preset)
     dataset = make_dataset(source, cfg_model.num_points, 4 * batch_size * (steps + warmup))
     with tempfile.TemporaryDirectory(prefix="bench_train_") as out:
         cfg = TrainConfig(data=source, preset=preset, out=out, batch_size=batch_size,
                           epochs=1 + (steps + warmup) * batch_size // max(1, len(dataset)),
                           max_steps=steps + warmup, num_workers=workers, val_every=0, checkpoint_every=0,
-                          progress=False)
+                          precision=precision, progress=False)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             res = train(cfg, dataset=dataset, val_set=False)
@@ -97,11 +105,14 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--workers", type=int, nargs="+", default=[0, 1], help="DataLoader worker counts to try")
+    ap.add_argument("--precision", default="auto", choices=PRECISIONS,
+                    help="the trainer's --precision (default auto: bf16 on AMX CPUs, else fp32)")
     args = ap.parse_args()
     presets = list(args.presets) + (["paper"] if args.paper and "paper" not in args.presets else [])
     sources = args.data or default_sources()
     torch.set_num_threads(args.threads)
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, fp32, batch {args.batch_size}, "
+    precision = resolve_precision(args.precision, "cpu")
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {precision}, batch {args.batch_size}, "
           f"{args.steps} timed steps after {args.warmup} warm-up; load average at start "
           f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     print(f"{'data':<22} {'preset':<7} {'workers':>7} {'step s':>8} {'triplets/s':>11} {'triplets/min':>13} "
@@ -112,7 +123,7 @@ def main() -> None:
             for workers in args.workers:
                 t0 = time.perf_counter()
                 r = bench(preset, args.batch_size, args.steps if preset != "paper" else max(3, args.steps // 4),
-                          args.warmup, workers, source)
+                          args.warmup, workers, source, precision)
                 results.append(r)
                 print(f"{_short(source):<22} {preset:<7} {workers:>7} {r['median_step_s']:>8.3f} "
                       f"{r['triplets_per_s_median']:>11.1f} {r['triplets_per_s_median'] * 60:>13.0f} "
