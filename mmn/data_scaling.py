@@ -13,6 +13,12 @@ arm (a fresh seeded draw each epoch), so the arms validate at the same steps. Th
 * held-out recall@1/@5/@10 of that checkpoint among all ISS volumes of each test submap of the
   held-out traversal, every ``frame_stride``-th query image (the shipped checkpoint's protocol).
 
+The ``other-world`` arm (``--other-dataset``) trains the same recipe for the same budget on the
+whole training split of another world's dataset (a city with more distinct places, say the
+``large`` preset's) and is measured on the same held-out traversal as every other arm: the places
+lever pulled beyond what the study's own world holds. Its validation columns are its own world's
+val split, so they compare with the other arms' only roughly.
+
 Which lever to pull is read on the validation columns; the held-out columns are measured once per
 arm and budget and reported beside them. Arms resume (their run folder, bitwise) and their results
 are kept in ``<out>/<arm>/heldout-<steps>.json`` (``/`` in an arm name written ``of``), so rerunning
@@ -47,19 +53,24 @@ from .utils import read_json, write_json_atomic
 #: another D: the paper's Table II, at the study's budget (notebook 05 shows them).
 ARMS = (("all", None, None, None), ("places-1/4", 0.25, None, None), ("places-1/2", 0.5, None, None),
         ("traversals-2", None, 2, None), ("dim-64", None, None, 64), ("dim-256", None, None, 256))
+#: The arm that trains on another world's dataset (``--other-dataset``), every pair of its train split.
+OTHER_WORLD_ARM = "other-world"
 
 
-def run_arm(name, places, traversals, args, descriptor_dim=None) -> dict:
+def run_arm(name, places, traversals, args, descriptor_dim=None, train_dataset=None) -> dict:
+    """Train one arm (or resume it) and measure it on ``args.dataset``'s held-out traversal; its
+    training data is ``train_dataset`` (another world's dataset) when given, else ``args.dataset``."""
     out = Path(args.out) / name.replace("/", "of")           # places-1/4 -> places-1of4
     done = out / f"heldout-{args.steps}.json"
     if done.exists():
         return json.loads(done.read_text())
     if args.table_only:
         return {}
-    info = DatasetInfo(args.dataset)
+    train_dataset = Path(train_dataset or args.dataset)
+    info = DatasetInfo(train_dataset)
     units = select_units(info, "train", places=places, traversals=traversals, seed=args.seed)
     epochs = math.ceil(args.steps / math.ceil(args.epoch_size / args.batch_size))
-    config = TrainConfig(data=str(args.dataset), out=str(out), preset="cpu", seed=args.seed,
+    config = TrainConfig(data=str(train_dataset), out=str(out), preset="cpu", seed=args.seed,
                          all_negatives=True, epochs=epochs, epoch_size=args.epoch_size,
                          batch_size=args.batch_size, train_places=places, train_traversals=traversals,
                          descriptor_dim=descriptor_dim, resume=(out / "last.pt").exists(), num_workers=args.num_workers,
@@ -86,7 +97,8 @@ def run_arm(name, places, traversals, args, descriptor_dim=None) -> dict:
         "val_recall@1": best.get("recall@1"), "val_recall@5": best.get("recall@5"),
         "val_chance@5": best.get("chance@5"),
         "heldout": curve, "command": command, "resumed": bool(config.resume),
-        "frame_stride": args.frame_stride,
+        "frame_stride": args.frame_stride, "train_dataset": str(train_dataset),
+        "heldout_dataset": str(args.dataset), "precision": result.config.precision,
     }
     write_json_atomic(done, record)
     return record
@@ -215,18 +227,28 @@ def main(argv=None) -> int:
     p.add_argument("--frame-stride", type=int, default=14)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--num-workers", type=int, default=1)
-    p.add_argument("--arms", nargs="*", default=[a[0] for a in ARMS], choices=[a[0] for a in ARMS])
+    p.add_argument("--arms", nargs="*", default=[a[0] for a in ARMS],
+                   choices=[a[0] for a in ARMS] + [OTHER_WORLD_ARM],
+                   help=f"the arms to run (default: every arm but {OTHER_WORLD_ARM}, which needs --other-dataset)")
+    p.add_argument("--other-dataset", type=Path, default=None,
+                   help=f"another world's dataset: the {OTHER_WORLD_ARM} arm trains on its whole train split")
     p.add_argument("--table-only", action="store_true", help="print the arms already done; train nothing")
     p.add_argument("--figure", type=Path, default=None, help="write the figure here (PNG)")
     p.add_argument("--json", type=Path, default=None, help="write the table here")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
+    if OTHER_WORLD_ARM in args.arms and args.other_dataset is None:
+        p.error(f"the {OTHER_WORLD_ARM} arm needs --other-dataset")
     records = []
     for name, places, traversals, dim in ARMS:
         if name in args.arms:
             r = run_arm(name, places, traversals, args, dim)
             if r:
                 records.append(r)
+    if OTHER_WORLD_ARM in args.arms:
+        r = run_arm(OTHER_WORLD_ARM, None, None, args, train_dataset=args.other_dataset)
+        if r:
+            records.append(r)
     print_table(records)
     if args.figure and records:
         import matplotlib

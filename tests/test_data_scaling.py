@@ -88,3 +88,29 @@ def test_descriptor_size_arms_train_their_D_and_make_table_ii(tiny_world_dataset
     table = S.format_dimension_rows(records)
     assert [ln.split("|")[1].strip() for ln in table.splitlines()[2:5]] == ["64", "128", "256"]
     assert "0.350" in table and "chance" in table
+
+
+def test_the_other_world_arm_trains_on_the_other_dataset_and_is_measured_on_this_one(tiny_world_dataset, tmp_path,
+                                                                                     monkeypatch):
+    from mmn.retrieval import embed_test_data, evaluation_submaps
+
+    first = evaluation_submaps(tiny_world_dataset)[:1]
+    measured = []
+
+    def embed_first(model, root, **kw):
+        measured.append(root)
+        return embed_test_data(model, root, submaps=first, **kw)
+
+    monkeypatch.setattr(S, "embed_test_data", embed_first)
+    other = tmp_path / "other-world-dataset"          # another path to a dataset: what it trains on is recorded
+    other.symlink_to(tiny_world_dataset, target_is_directory=True)
+    argv = ["--dataset", str(tiny_world_dataset), "--out", str(tmp_path / "study"), "--epoch-size", "64",
+            "--frame-stride", "200", "--arms", S.OTHER_WORLD_ARM, "--no-progress", "--num-workers", "0", "--steps", "1"]
+    with pytest.raises(SystemExit):
+        S.main(argv)                                   # the arm needs --other-dataset
+    assert S.main(argv + ["--other-dataset", str(other)]) == 0
+    rec = json.loads((tmp_path / "study" / S.OTHER_WORLD_ARM / "heldout-1.json").read_text())
+    assert f"--dataset {other}" in rec["command"] and rec["train_dataset"] == str(other)
+    assert rec["pairs"] == DatasetInfo(other).meta["counts"]["train"]["pairs"]
+    assert measured == [tiny_world_dataset] and rec["heldout_dataset"] == str(tiny_world_dataset)
+    assert rec["precision"] == "fp32"                 # the suite's (tests/conftest.py)
