@@ -40,8 +40,10 @@ def parameter_hash(model: torch.nn.Module) -> str:
 def save_checkpoint(path: str | os.PathLike, payload: dict) -> Path:
     """Write a checkpoint atomically (temporary name, then rename)."""
     path = Path(path)
-    with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        # through a file object: torch names the zip's records after a path it is given (here the
+        # random temporary name), so the same payload would not give the same bytes
+        torch.save(payload, f)
     return path
 
 
@@ -88,7 +90,7 @@ def load_model_state(model: MatchNet, ckpt: dict | str | os.PathLike) -> MatchNe
 
 #: The checkpoint shipped with the kit (trained by ``python -m mmn train`` on the small world; the
 #: command, seed and metrics are recorded inside it and in ``data/checkpoints/README.md``).
-SHIPPED_CHECKPOINT = Path(__file__).resolve().parent.parent / "data" / "checkpoints" / "matchnet_small.pt"
+SHIPPED_CHECKPOINT = Path(__file__).resolve().parent.parent / "data" / "checkpoints" / "matchnet_large.pt"
 
 
 def default_checkpoint() -> Path | None:
@@ -127,6 +129,52 @@ def export_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, half: bool
     return save_checkpoint(dst, slim)
 
 
+def held_out_metrics(path: str | os.PathLike, dataset: str | None = None) -> dict:
+    """The flat ``held_out_*`` metrics a shipped checkpoint carries, read from a JSON file holding a
+    recall curve (:func:`mmn.retrieval.recall_curve`'s dict: ``ks``, ``recall``, ``chance``, ...),
+    or a record holding one under ``heldout`` (a data-scaling study record) or ``recall`` (the
+    ``results.json`` of ``python -m mmn evaluate`` or the demo).
+
+    Raises:
+        MissingFileError: no such file. ConfigError: no recall curve with K = 1 and 5 in it.
+
+    Example:
+        >>> extra = held_out_metrics("heldout-6400.json")           # doctest: +SKIP
+        >>> export_checkpoint("run/best.pt", "shipped.pt", extra_metrics=extra)   # doctest: +SKIP
+    """
+    import json
+
+    path = Path(path)
+    if not path.is_file():
+        raise MissingFileError("held-out recall file not found", path)
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise ConfigError(f"{path}: not a JSON file ({e})") from e
+    curve = record
+    for key in ("heldout", "recall"):
+        if isinstance(curve, dict) and isinstance(curve.get(key), dict):
+            curve = curve[key]
+    try:
+        ks = [int(k) for k in curve["ks"]]
+        recall = {k: float(r) for k, r in zip(ks, curve["recall"])}
+        chance = {k: float(c) for k, c in zip(ks, curve["chance"])}
+        out = {f"held_out_recall@{k}": recall[k] for k in (1, 5)}
+        out.update({f"held_out_chance@{k}": chance[k] for k in (1, 5)})
+    except (KeyError, TypeError, ValueError) as e:
+        raise ConfigError(f"{path}: no recall curve with recall and chance at K = 1 and 5 ({e!r})") from e
+    for key in ("pairs", "frames", "mean_volumes", "median_rank"):
+        if key in curve:
+            out[f"held_out_{key}"] = curve[key]
+    stride = record.get("frame_stride", (record.get("info") or {}).get("frame_stride"))
+    if stride is not None:
+        out["held_out_frame_stride"] = stride
+    if dataset is not None:
+        out["held_out_dataset"] = dataset
+    out["held_out_recall_curve"] = curve
+    return out
+
+
 def checkpoint_report(path: str | os.PathLike | None) -> str:
     """What a checkpoint records: how it was trained and every recall it carries, chance beside.
 
@@ -148,21 +196,35 @@ def checkpoint_report(path: str | os.PathLike | None) -> str:
         if not isinstance(m, dict):
             return
         if "recall@1" in m:
-            line = f"{prefix or 'metrics'}: recall@1 {m['recall@1']:.3f}"
-            if "chance@1" in m:
-                line += f" (chance {m['chance@1']:.3f})"
-            if "recall@5" in m:
-                line += f", recall@5 {m['recall@5']:.3f}"
-                if "chance@5" in m:
-                    line += f" (chance {m['chance@5']:.3f})"
+            line = _recall_line(prefix or "metrics", m)
             if "queries" in m:
                 line += f", {m['queries']} queries"
             lines.append(line)
         for key, value in m.items():
             walk(f"{prefix}/{key}" if prefix else str(key), value)
 
-    walk("", ckpt.get("metrics") or {})
+    metrics = ckpt.get("metrics") or {}
+    walk("", metrics)
+    if "held_out_recall@1" in metrics:     # added at export (export_checkpoint's extra_metrics)
+        m = {k[len("held_out_"):]: v for k, v in metrics.items() if k.startswith("held_out_")}
+        details = [f"median rank {m['median_rank']:g} of ~{m.get('mean_volumes', float('nan')):.0f}"
+                   if "median_rank" in m else "",
+                   f"{m['pairs']} pairs of {m.get('frames', '?')} images" if "pairs" in m else "",
+                   f"on {m['dataset']}" if "dataset" in m else ""]
+        lines.append(", ".join([_recall_line("held-out", m, digits=4)] + [d for d in details if d]))
     return "\n".join(lines)
+
+
+def _recall_line(label: str, m: dict, digits: int = 3) -> str:
+    """``label: recall@1 r (chance c), recall@5 r (chance c)`` for what ``m`` holds."""
+    line = f"{label}: recall@1 {m['recall@1']:.{digits}f}"
+    if "chance@1" in m:
+        line += f" (chance {m['chance@1']:.{digits}f})"
+    if "recall@5" in m:
+        line += f", recall@5 {m['recall@5']:.{digits}f}"
+        if "chance@5" in m:
+            line += f" (chance {m['chance@5']:.{digits}f})"
+    return line
 
 
 def resolve_checkpoint(path=None) -> Path:
@@ -174,7 +236,7 @@ def resolve_checkpoint(path=None) -> Path:
         return p
     found = default_checkpoint()
     if found is None:
-        raise CheckpointError("no shipped checkpoint found (data/checkpoints/matchnet_small.pt); "
+        raise CheckpointError("no shipped checkpoint found (data/checkpoints/matchnet_large.pt); "
                               "train one with 'python -m mmn train' and pass --checkpoint PATH")
     return found
 

@@ -64,8 +64,8 @@ from . import __version__, configs, network
 from .dataset import DatasetInfo, RetrievalSet, select_units, TripletDataset
 from .errors import ConfigError, MissingFileError, MMNWarning
 from .configs import Config
-from .checkpoint import (CHECKPOINT_FORMAT, export_checkpoint, load_model_state, parameter_hash,
-                         read_checkpoint, save_checkpoint)
+from .checkpoint import (CHECKPOINT_FORMAT, export_checkpoint, held_out_metrics, load_model_state,
+                         parameter_hash, read_checkpoint, save_checkpoint)
 from .network import MatchNet, ModelConfig
 from .precision import autocast, PRECISIONS, resolve_precision
 from .retrieval import chance_recall_at_k, rank_of_true, recall_at_k, top_k
@@ -1003,14 +1003,22 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
     p.add_argument("--export", metavar="CHECKPOINT", default=None,
                    help="instead of training: write an inference-only fp16 copy of CHECKPOINT to --out")
+    p.add_argument("--held-out-recall", metavar="JSON", default=None,
+                   help="with --export: add this held-out recall to the copy's metrics (a recall curve, or a "
+                        "data-scaling study record or evaluate/demo results.json holding one)")
+    p.add_argument("--held-out-dataset", metavar="TEXT", default=None,
+                   help="with --held-out-recall: which held-out traversal it was measured on, in words")
     return p
 
 
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser(prog).parse_args(argv)
+    if args.held_out_recall and not args.export:
+        raise ConfigError("--held-out-recall goes with --export (it adds metrics to an exported copy)")
     if args.export:
-        dst = export_checkpoint(args.export, args.out)
+        extra = held_out_metrics(args.held_out_recall, args.held_out_dataset) if args.held_out_recall else None
+        dst = export_checkpoint(args.export, args.out, extra_metrics=extra)
         print(f"wrote {dst} ({dst.stat().st_size / 1e6:.1f} MB)")
         return 0
     fields = {f.name for f in dataclasses.fields(TrainConfig)}

@@ -482,6 +482,36 @@ def test_nearest_neighbours_mark_the_ground_truth_pair():
     plt.close(fig)
 
 
+def test_export_cli_adds_the_held_out_recall_and_the_same_payload_gives_the_same_bytes(base_run, tmp_path):
+    ks = [1, 2, 3, 4, 5]
+    curve = {"ks": ks, "recall": [0.1, 0.2, 0.3, 0.4, 0.5], "chance": [0.01, 0.02, 0.03, 0.04, 0.05],
+             "pairs": 10, "frames": 2, "mean_volumes": 50.0, "median_rank": 3.0}
+    study_record = tmp_path / "heldout-100.json"
+    study_record.write_text(json.dumps({"frame_stride": 14, "heldout": curve}))
+    best = str(base_run.run_dir / "best.pt")
+    outs = [tmp_path / "a" / "shipped.pt", tmp_path / "b" / "other-name.pt"]
+    for out in outs:
+        assert T.main(["--export", best, "--out", str(out), "--held-out-recall", str(study_record),
+                       "--held-out-dataset", "the tiny world's held-out traversal"]) == 0
+    assert outs[0].read_bytes() == outs[1].read_bytes()       # no temporary name inside the archive
+    metrics = C.read_checkpoint(outs[0])["metrics"]
+    assert metrics["held_out_recall@5"] == 0.5 and metrics["held_out_chance@1"] == 0.01
+    assert metrics["held_out_frame_stride"] == 14 and metrics["held_out_median_rank"] == 3.0
+    assert metrics["held_out_recall_curve"]["recall"] == curve["recall"]
+    assert "held-out: recall@1 0.1000 (chance 0.0100), recall@5 0.5000" in C.checkpoint_report(outs[0])
+    # evaluate's results.json holds the curve under "recall" and the stride under "info"
+    results = tmp_path / "results.json"
+    results.write_text(json.dumps({"recall": curve, "info": {"frame_stride": 3}}))
+    assert C.held_out_metrics(results)["held_out_frame_stride"] == 3
+    with pytest.raises(MissingFileError):
+        C.held_out_metrics(tmp_path / "absent.json")
+    (tmp_path / "no-curve.json").write_text(json.dumps({"heldout": {"ks": [1, 2]}}))
+    with pytest.raises(ConfigError, match="no recall curve"):
+        C.held_out_metrics(tmp_path / "no-curve.json")
+    with pytest.raises(ConfigError, match="goes with --export"):
+        T.main(["--held-out-recall", str(study_record), "--out", str(tmp_path / "c")])
+
+
 def test_checkpoint_report(base_run, tmp_path):
     assert "no shipped checkpoint" in C.checkpoint_report(None)
     assert "no checkpoint at" in C.checkpoint_report(tmp_path / "absent.pt")
@@ -494,6 +524,14 @@ def test_checkpoint_report(base_run, tmp_path):
                               extra_metrics={"test": {"recall@1": 0.25, "recall@5": 0.5, "chance@1": 0.01,
                                                       "chance@5": 0.05}})
     assert "test: recall@1 0.250 (chance 0.010), recall@5 0.500 (chance 0.050)" in C.checkpoint_report(dst)
+    # the flat held-out metrics the shipped checkpoint carries get a line of their own
+    held = C.export_checkpoint(base_run.run_dir / "best.pt", tmp_path / "held.pt",
+                               extra_metrics={"held_out_recall@1": 0.0248, "held_out_chance@1": 0.0009,
+                                              "held_out_recall@5": 0.1099, "held_out_chance@5": 0.0045,
+                                              "held_out_median_rank": 37.0, "held_out_mean_volumes": 1133.8,
+                                              "held_out_pairs": 3713, "held_out_frames": 106})
+    assert ("held-out: recall@1 0.0248 (chance 0.0009), recall@5 0.1099 (chance 0.0045), median rank 37 "
+            "of ~1134, 3713 pairs of 106 images") in C.checkpoint_report(held)
 
 
 def test_loss_curve_png_leaves_pyplot_alone(base_run, tmp_path):
