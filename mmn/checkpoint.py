@@ -21,7 +21,7 @@ import torch
 
 from .errors import CheckpointError, ConfigError, MissingFileError
 from .network import MatchNet, ModelConfig
-from .utils import atomic_path
+from .utils import atomic_path, read_json
 
 
 CHECKPOINT_FORMAT = "mmn-matchnet-checkpoint/1"
@@ -88,8 +88,9 @@ def load_model_state(model: MatchNet, ckpt: dict | str | os.PathLike) -> MatchNe
     return model
 
 
-#: The checkpoint shipped with the kit (trained by ``python -m mmn train`` on the small world; the
-#: command, seed and metrics are recorded inside it and in ``data/checkpoints/README.md``).
+#: The checkpoint shipped with the kit (trained by ``python -m mmn train`` on the large world and
+#: measured on the small world's held-out traversal; the command, seed and metrics are recorded
+#: inside it and in ``data/checkpoints/README.md``).
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parent.parent / "data" / "checkpoints" / "matchnet_large.pt"
 
 
@@ -136,21 +137,14 @@ def held_out_metrics(path: str | os.PathLike, dataset: str | None = None) -> dic
     ``results.json`` of ``python -m mmn evaluate`` or the demo).
 
     Raises:
-        MissingFileError: no such file. ConfigError: no recall curve with K = 1 and 5 in it.
+        MissingFileError: no such file. DataFormatError: not JSON. ConfigError: no recall curve
+        with K = 1 and 5 in it.
 
     Example:
         >>> extra = held_out_metrics("heldout-6400.json")           # doctest: +SKIP
         >>> export_checkpoint("run/best.pt", "shipped.pt", extra_metrics=extra)   # doctest: +SKIP
     """
-    import json
-
-    path = Path(path)
-    if not path.is_file():
-        raise MissingFileError("held-out recall file not found", path)
-    try:
-        record = json.loads(path.read_text())
-    except (OSError, ValueError) as e:
-        raise ConfigError(f"{path}: not a JSON file ({e})") from e
+    record = read_json(path)
     curve = record
     for key in ("heldout", "recall"):
         if isinstance(curve, dict) and isinstance(curve.get(key), dict):
