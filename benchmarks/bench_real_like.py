@@ -10,6 +10,16 @@ generator pays for), exports it as RobotCar run folders with no ground truth
 ``vote`` and ``magsac``). Prints seconds per image, per lidar km and per submap, the disk per km,
 and the extrapolation to the paper's 35 + 1 traversals (the counts per km at the real sensor rates
 are stated beside it). Nothing is asserted: the numbers are for the README's plan.
+
+Two finer measurements follow (``--no-scaling`` / ``--no-breakdown`` skip them):
+
+* scaling: the mining stage again with one local process and on a local Dask cluster of as many
+  one-thread workers as the pool had processes, so the parallel efficiency that the extrapolation
+  to more cores uses is measured, not assumed;
+* the per-query cost inside ``evaluate`` at the real resolution, on one held-out image: reading and
+  undistorting it, cropping its SIFT keypoints' patches, embedding them (fp32, and bf16 where the
+  CPU has bf16 units), embedding the submap's volumes, and each estimator's localisation time
+  (``results.json``).
 """
 
 from __future__ import annotations
@@ -37,6 +47,9 @@ ROUTE_KM = 10.0
 #: The real sensors: the LMS-151 at 50 Hz; the mono cameras at ~11 Hz each, two of them.
 REAL_CAMERA_HZ = 11.0
 REAL_LIDAR_HZ = 50.0
+#: The held-out evaluation at the paper's scale takes every 14th image, the stride of the demo's
+#: frames on small's held-out traversal (every image costs 14 times as much).
+DEMO_FRAME_STRIDE = 14
 
 
 def _du(path: Path) -> int:
@@ -60,6 +73,9 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=3, help="traversals (3: two mapped, one held out)")
     ap.add_argument("--frame-stride", type=int, default=8,
                     help="evaluate every n-th held-out query image (8; the cost is per image)")
+    ap.add_argument("--workers", type=int, default=2, help="local processes of map and dataset (2)")
+    ap.add_argument("--no-scaling", action="store_true", help="skip mining with 1 process and on Dask")
+    ap.add_argument("--no-breakdown", action="store_true", help="skip the per-query cost breakdown")
     ap.add_argument("--keep", action="store_true", help="keep the work folder")
     args = ap.parse_args()
     root = args.out or Path(tempfile.mkdtemp(prefix="mmn-real-like-"))
@@ -76,7 +92,7 @@ def main() -> None:
     log: list = []
     print("stages (2 worker processes where the stage has them):")
     t_map = _run(["map", *ws], log)
-    t_mine = _run(["dataset", *ws, "--no-progress"], log)
+    t_mine = _run(["dataset", *ws, "--no-progress", "--workers", str(args.workers)], log)
     info = DatasetInfo(root / "ws" / "dataset")
     t_eval = _run(["evaluate", "--dataset", str(info.root), "--estimator", "vote,magsac",
                    "--frame-stride", str(args.frame_stride),
@@ -114,19 +130,102 @@ def main() -> None:
     total_km = PAPER_TRAVERSALS * ROUTE_KM
     mine_s = per_km_images * (t_mine / images) * total_km
     map_s = (t_map / km) * total_km
-    test_queries = ROUTE_KM * per_km_images                           # the held-out traversal
+    # the held-out traversal, every DEMO_FRAME_STRIDE-th image as the demo takes it (every image / that)
+    test_queries = ROUTE_KM * per_km_images / DEMO_FRAME_STRIDE
     eval_s = test_queries * t_eval / queries
     print(f"\nthe paper's scale: {PAPER_TRAVERSALS} traversals x {ROUTE_KM:g} km, {per_km_images:,.0f} images/km "
           f"at {REAL_CAMERA_HZ:g} Hz x 2 cameras, {REAL_LIDAR_HZ:g} Hz lidar")
-    print(f"{'':22s} {'2 cores':>10s} {'32 cores':>10s}")
-    for name, s in (("maps", map_s), ("mining", mine_s), ("held-out evaluation", eval_s)):
-        print(f"{name:22s} {s / 3600:9.1f} h {s / 3600 / 16:9.1f} h")
+    print(f"{'':38s} {'2 cores':>10s} {'32 cores':>10s}")
+    for name, s in (("maps", map_s), ("mining", mine_s),
+                    (f"held-out evaluation, every {DEMO_FRAME_STRIDE}th image", eval_s)):
+        print(f"{name:38s} {s / 3600:9.1f} h {s / 3600 / 16:9.1f} h")
     print(f"disk: runs ~{disk['runs'] / km * REAL_CAMERA_HZ / args.rate * total_km / 1e12:.1f} TB, maps "
           f"{disk['maps'] / km * total_km / 1e9:.0f} GB, dataset {disk['dataset'] / km * total_km / 1e9:.0f} GB")
-    print("(32 cores: 16 times the 2-core throughput, the per-submap work being independent; the "
-          "stages' pools use at most 2 processes today)")
+    print("(32 cores: 16 times the 2-core throughput, were the per-submap work to scale linearly; the "
+          "scaling below measures how far it does from 1 to 2 processes)")
+    efficiency = None
+    if not args.no_scaling:
+        efficiency = _scaling(ws, root, t_mine, args.workers, log)
+    if efficiency is not None:
+        print(f"32 cores at the measured {args.workers}-process efficiency ({efficiency:.0%}): mining "
+              f"{mine_s / 3600 * args.workers / 32 / efficiency:.1f} h, held-out evaluation "
+              f"{eval_s / 3600 * args.workers / 32 / efficiency:.1f} h (if it held at 32)")
+    if not args.no_breakdown:
+        _breakdown(info, results)
     if not args.keep and args.out is None:
         shutil.rmtree(root)
+
+
+def _scaling(ws: list[str], root: Path, t_mine: float, workers: int, log: list) -> float | None:
+    """Mining again with 1 local process and on a local Dask cluster of ``workers`` one-thread
+    workers, into fresh folders; prints the speed-ups and returns the local pool's efficiency."""
+    print(f"\nscaling of the mining stage ({os.cpu_count()} cores here):")
+    t_one = _run(["dataset", *ws, "--no-progress", "--workers", "1", "--out", str(root / "dataset-1")], log)
+    speedup = t_one / t_mine
+    print(f"  {workers} local processes: {speedup:.2f}x one process (efficiency {speedup / workers:.0%})")
+    try:
+        import distributed
+    except ImportError:
+        print("  Dask cluster: skipped (pip install 'distributed')")
+        return speedup / workers
+    environ = dict(os.environ)   # LocalCluster sets OMP_NUM_THREADS=1 here too, for what follows
+    with distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster:
+        t_dask = _run(["dataset", *ws, "--no-progress", "--scheduler", cluster.scheduler_address,
+                       "--out", str(root / "dataset-dask")], log)
+    os.environ.clear()
+    os.environ.update(environ)
+    print(f"  a local Dask cluster of {workers} one-thread workers: {t_one / t_dask:.2f}x one process, "
+          f"{t_mine / t_dask:.2f}x the local pool")
+    return speedup / workers
+
+
+def _breakdown(info: DatasetInfo, results: dict) -> None:
+    """The cost of one held-out query image at the real resolution, step by step."""
+    import torch
+
+    from mmn import mining
+    from mmn.checkpoint import load_checkpoint, resolve_checkpoint
+    from mmn.dataset import load_test_queries
+    from mmn.precision import bf16_is_fast
+    from mmn.retrieval import evaluation_submaps
+
+    model, _ = load_checkpoint(resolve_checkpoint(None))
+    unit = evaluation_submaps(info.root)[0]
+    queries = list(load_test_queries(info.root, num_points=model.config.num_points, submaps=[unit]))
+    q = max(queries, key=lambda x: len(x.keypoints))            # the busiest image: an upper bound
+    timed = {}
+
+    def clock(name, fn):
+        t = time.perf_counter()
+        out = fn()
+        timed[name] = time.perf_counter() - t
+        return out
+
+    image = clock("image", q.image)
+    patches = clock("crop", lambda: mining.crop_patches(image, q.keypoints[:, :2], q.sides, q._patch_size))
+    with torch.no_grad():
+        clock("patches fp32", lambda: model.embed_patches(patches, batch_size=64))
+        if bf16_is_fast():
+            clock("patches bf16", lambda: model.embed_patches(patches, batch_size=64, precision="bf16"))
+        clock("volumes fp32", lambda: model.embed_volumes(q.volumes, batch_size=64))
+    n, m = len(q.keypoints), len(q.volumes)
+    print(f"\none held-out query image at {q.image_size[1]}x{q.image_size[0]} ({q.image_id}: {n:,} SIFT "
+          f"keypoints, its submap {m:,} ISS volumes; model preset {model.config.preset}, "
+          f"{torch.get_num_threads()} threads):")
+    print(f"  read + undistort the image    {timed['image']:8.2f} s")
+    print(f"  crop {n:,} patches             {timed['crop']:8.2f} s  ({timed['crop'] / n * 1e3:.2f} ms/patch)")
+    for k in ("patches fp32", "patches bf16"):
+        if k in timed:
+            print(f"  embed the patches, {k[-4:]}      {timed[k]:8.2f} s  ({n / timed[k]:,.0f} patches/s)")
+    print(f"  embed the volumes, fp32       {timed['volumes fp32']:8.2f} s  ({m / timed['volumes fp32']:,.0f} "
+          "volumes/s; once per submap, shared by its images)")
+    for est, rows in results["by_estimator"].items():
+        t = rows.get("honest", {}).get("mean_time_s")
+        if t is not None:
+            print(f"  localise, {est:6s} (honest row)  {t:8.2f} s  (mean over the evaluated images)")
+    print("  (evaluate runs each estimator for every protocol row; the image, patch and volume steps "
+          "run once per image)")
 
 
 if __name__ == "__main__":

@@ -36,13 +36,14 @@ def fit_match_likelihood(model, dataset_root, *, traversal: str = "mapping", fra
     ``traversal`` "mapping" (default): the test submaps of the mapping traversals -- the slice the
     kit chooses its localisation settings on, disjoint from the held-out traversal (refused).
     Every ``frame_stride``-th query image; the rank of each ground-truth volume among all volumes of
-    its submap, by descriptor distance, becomes a quantile.
+    its submap, by descriptor distance, becomes a quantile. Only the paired keypoints' patches are
+    embedded (``patches="paired"``), or read from ``cache_dir`` when an evaluation cached them all.
     """
     info = DatasetInfo(dataset_root)
     units = _validation_units(dataset_root, info, traversal)
     quantiles, frames = [], 0
     for sd in embed_test_data(model, dataset_root, submaps=units, frame_stride=frame_stride,
-                              cache_dir=cache_dir, show_progress=show_progress):
+                              cache_dir=cache_dir, show_progress=show_progress, patches="paired"):
         for q, pd in zip(sd.queries, sd.patch_desc):
             frames += 1
             gt = np.asarray(q.gt_pairs, np.int64).reshape(-1, 2)

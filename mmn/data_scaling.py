@@ -81,7 +81,7 @@ def run_arm(name, places, traversals, args, descriptor_dim=None, train_dataset=N
     best = result.metrics.get("best") or {}
     model, _ = load_checkpoint(result.best_checkpoint)
     curve = recall_curve(embed_test_data(model, args.dataset, frame_stride=args.frame_stride,
-                                         show_progress=not args.no_progress))
+                                         show_progress=not args.no_progress, patches="paired"))
     record = {
         "arm": name, "train_places": places, "train_traversals": traversals,
         "descriptor_dim": int(model.config.descriptor_dim),

@@ -147,7 +147,8 @@ def embed_volumes(model, volumes: np.ndarray, batch_size: int = 64, precision: s
 
 def embed_test_data(model, dataset_root, traversal: str | None = None, frame_stride: int = 1,
                     cache_dir=None, batch_size: int = 64, submaps=None, seed: int = 0,
-                    show_progress: bool | None = None, precision: str = "fp32") -> Iterator[SubmapDescriptors]:
+                    show_progress: bool | None = None, precision: str = "fp32",
+                    patches: str = "all") -> Iterator[SubmapDescriptors]:
     """Yield :class:`SubmapDescriptors` for every test submap of ``traversal`` (see
     :func:`evaluation_submaps`), embedding each submap's volumes once and every SIFT patch of the
     evaluated query images.
@@ -160,7 +161,14 @@ def embed_test_data(model, dataset_root, traversal: str | None = None, frame_str
     (0, D) descriptor arrays, never an error. ``precision`` (:mod:`mmn.precision`): "fp32" (the
     default: the same descriptors on every machine), "bf16" or "auto" (bf16 where the CPU has
     bf16 units); a bf16 cache is kept apart (``<digest>-bf16``).
+
+    ``patches`` "all" (default: what localisation needs) or "paired": only the patches of keypoints
+    in a ground-truth pair are embedded, the other rows of ``patch_desc`` are NaN -- all that recall
+    and the match likelihood read, a few patches in a thousand of a real-resolution image. "paired"
+    reads the full cache when it exists and writes none.
     """
+    if patches not in ("all", "paired"):
+        raise ConfigError(f"patches must be 'all' or 'paired', got {patches!r}")
     precision = resolve_precision(precision, model.device)
     units = list(submaps) if submaps is not None else evaluation_submaps(dataset_root, traversal)
     dim = int(model.config.descriptor_dim)
@@ -182,6 +190,11 @@ def embed_test_data(model, dataset_root, traversal: str | None = None, frame_str
                              len(first.points3d), dim)
         if cached is not None:
             vol, pats = cached
+        elif patches == "paired":
+            vol = _embed(model.embed_volumes, first.volumes, dim, batch_size, precision)
+            pats = [_embed_paired(model, q, dim, batch_size, precision)
+                    for q in progress(queries, desc=f"paired patches {run} {submap}", leave=False,
+                                      disable=quiet)]
         else:
             vol = _embed(model.embed_volumes, first.volumes, dim, batch_size, precision)
             pats = [_embed(model.embed_patches, q.patches() if len(q.keypoints) else [], dim, batch_size,
@@ -197,6 +210,16 @@ def embed_test_data(model, dataset_root, traversal: str | None = None, frame_str
         yield SubmapDescriptors(run=run, submap=int(submap), points3d=first.points3d,
                                 labels3d=first.labels3d, volume_desc=vol, queries=queries,
                                 patch_desc=pats, frames_total=total, from_cache=cached is not None)
+
+
+def _embed_paired(model, query, dim: int, batch_size: int, precision: str) -> np.ndarray:
+    """(P, D) descriptors of a query's keypoints: embedded for the keypoints of its ground-truth
+    pairs, NaN for the rest."""
+    out = np.full((len(query.keypoints), dim), np.nan, np.float32)
+    rows = np.unique(np.asarray(query.gt_pairs, np.int64).reshape(-1, 2)[:, 0])
+    if len(rows):
+        out[rows] = _embed(model.embed_patches, query.patches(rows), dim, batch_size, precision)
+    return out
 
 
 def _read_cache(path, image_ids, num_patches, num_volumes, dim):

@@ -14,7 +14,7 @@ import torch
 from mmn import configs
 from mmn import dataset as D
 from mmn import evaluation as E
-from mmn import network
+from mmn import mining, network
 from mmn import retrieval as R
 from mmn.errors import ConfigError, MMNWarning
 
@@ -171,6 +171,35 @@ def test_embed_test_data_and_its_cache(info, tmp_path):
     c = R.recall_curve(first)
     assert c["pairs"] > 0 and np.all(np.diff(c["recall"]) >= 0)
     assert c["recall"][9] < 10 * c["chance"][9] + 0.05
+
+
+def test_paired_patches_give_the_same_recall_for_a_fraction_of_the_work(info, tmp_path, monkeypatch):
+    """patches="paired" embeds only the ground-truth pairs' patches: the same descriptors there,
+    NaN elsewhere, the same recall curve; with a full cache it reads that instead."""
+    model = untrained_model()
+    full = list(R.embed_test_data(model, info.root, frame_stride=4, show_progress=False))
+    cropped = []
+    crop = mining.crop_patches
+    monkeypatch.setattr(mining, "crop_patches", lambda image, xy, *a, **k: cropped.append(len(xy))
+                        or crop(image, xy, *a, **k))
+    paired = list(R.embed_test_data(model, info.root, frame_stride=4, show_progress=False, patches="paired"))
+    keypoints = sum(len(q.keypoints) for sd in full for q in sd.queries)
+    assert 0 < sum(cropped) < keypoints / 5
+    for a, b in zip(full, paired):
+        np.testing.assert_array_equal(a.volume_desc, b.volume_desc)
+        for q, pa, pb in zip(a.queries, a.patch_desc, b.patch_desc):
+            rows = np.unique(q.gt_pairs[:, 0])
+            assert pb.shape == pa.shape and np.isnan(np.delete(pb, rows, axis=0)).all()
+            np.testing.assert_allclose(pb[rows], pa[rows], atol=1e-5)
+    assert R.recall_curve(paired) == R.recall_curve(full)
+    # a full cache serves the paired request as it is
+    cache = tmp_path / "cache"
+    list(R.embed_test_data(model, info.root, frame_stride=4, cache_dir=cache, show_progress=False))
+    again = list(R.embed_test_data(model, info.root, frame_stride=4, cache_dir=cache, show_progress=False,
+                                   patches="paired"))
+    assert all(sd.from_cache for sd in again)
+    with pytest.raises(ConfigError, match="patches"):
+        next(R.embed_test_data(model, info.root, patches="some"))
 
 
 def test_compare_dimensions_table(info):

@@ -126,14 +126,7 @@ def test_whole_cli_on_robotcar_runs_without_truth(real_like, tiny_world_dataset,
     assert report["has_truth"] is False and report["precision"] == {}
     assert "precision vs truth: not available" in format_report(report)
 
-    out = tmp_path / "train"
-    assert T.main(["--dataset", str(info.root), "--out", str(out), "--model-preset", "tiny", "--batch-size", "8",
-                   "--epochs", "1", "--max-steps", "3", "--val-every", "0", "--checkpoint-every", "0",
-                   "--no-progress"]) == 0
-    ckpt = out / "last.pt"
-    assert calibration.main(["--dataset", str(info.root), "--checkpoint", str(ckpt), "--frame-stride", "16",
-                             "--no-progress"]) == 0
-    assert (out / "last.likelihood.json").exists()
+    ckpt = _train_and_calibrate(info.root, tmp_path / "train", calibration_stride=16)
     ev_out = tmp_path / "eval"
     assert E.main(["--dataset", str(info.root), "--checkpoint", str(ckpt), "--estimator", "vote",
                    "--protocols", "honest,oracle,prior", "--frame-stride", "48", "--cross-traversal",
@@ -155,6 +148,88 @@ def test_whole_cli_on_robotcar_runs_without_truth(real_like, tiny_world_dataset,
     assert shapes[0] == shapes[1]
 
 
+def _train_and_calibrate(dataset, out, calibration_stride: int):
+    """A few training steps of the tiny model and its match likelihood, through the command lines;
+    returns the checkpoint."""
+    assert T.main(["--dataset", str(dataset), "--out", str(out), "--model-preset", "tiny", "--batch-size", "8",
+                   "--epochs", "1", "--max-steps", "3", "--val-every", "0", "--checkpoint-every", "0",
+                   "--no-progress"]) == 0
+    ckpt = out / "last.pt"
+    assert calibration.main(["--dataset", str(dataset), "--checkpoint", str(ckpt), "--frame-stride",
+                             str(calibration_stride), "--no-progress"]) == 0
+    assert (out / "last.likelihood.json").exists()
+    return ckpt
+
+
 def _shape(x):
-    """The key structure of a JSON document (leaves are "value")."""
-    return {k: _shape(v) for k, v in x.items()} if isinstance(x, dict) else "value"
+    """The key structure of a JSON document (leaves are "value"); a histogram of failure kinds counts
+    as one value (its keys are what happened to the frames, which differs between worlds)."""
+    return {k: "value" if k == "failures" else _shape(v) for k, v in x.items()} if isinstance(x, dict) \
+        else "value"
+
+
+# ------------------------------------------------------------------ the real cameras' geometry
+#: Three short traversals with the real mono cameras (1024x1024, fx = fy = 400, an equidistant
+#: ~180 deg fisheye), at 2 Hz; 30 m submaps give each mapping traversal a training and a test submap.
+REAL_GEOMETRY = dict(preset="tiny", seed=0, runs=3, camera_size=1024, camera_lens="equidistant",
+                     camera_rate_hz=2.0, camera_ambient_occlusion=False, camera_reflections=False,
+                     drive_route_length_m=75.0)
+SUBMAP_M = ["--submap-length", "30"]
+
+
+@pytest.fixture(scope="module")
+def real_geometry(tmp_path_factory):
+    """A world with the real cameras' geometry, and its runs exported as a RobotCar download."""
+    from mmn.world import generate_world
+
+    root = tmp_path_factory.mktemp("robotcar-1024")
+    world = generate_world(root / "world", workers=2, show_progress=False, **REAL_GEOMETRY)
+    export_real_like(world, root / "runs", root / "sdk", chunks=3, show_progress=False)
+    return root, world
+
+
+def test_whole_cli_at_the_real_camera_geometry(real_geometry, tiny_world, tmp_path):
+    """The RobotCar user's command lines on runs with the real cameras (1024^2 fisheye through the
+    SDK folder's LUT) and no truth: the INS-mined pairs are those mined beside the truth, and the
+    truth says they are right; every later stage runs; the demo's results.json is shaped as on a
+    synthetic world's."""
+    root, world = real_geometry
+    run = RobotCarRun(root / "runs" / world.test_run, models_dir=root / "sdk" / "models",
+                      extrinsics_dir=root / "sdk" / "extrinsics")
+    model = run.camera_model("mono_left")
+    assert model.K[0, 0] == model.K[1, 1] == 400
+    c, r = np.meshgrid(np.arange(1024.0), np.arange(1024.0))
+    assert np.hypot(model.lut[0] - c.ravel(), model.lut[1] - r.ravel()).max() > 200   # a fisheye's LUT
+
+    runs = ["--runs", str(root / "runs"), "--sdk", str(root / "sdk"), "--test-run", world.test_run,
+            "--work", str(tmp_path / "ws")]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", MMNWarning)
+        assert lidar_map.main(runs + SUBMAP_M) == 0
+        assert dataset_cli.main(runs + ["--no-progress"]) == 0
+        assert lidar_map.main(["--world", str(world.path)] + SUBMAP_M) == 0
+        assert dataset_cli.main(["--world", str(world.path), "--no-progress"]) == 0
+    info, ref = DatasetInfo(tmp_path / "ws" / "dataset"), DatasetInfo(world.path / "dataset")
+    assert info.meta["counts"] == ref.meta["counts"] and info.meta["counts"]["train"]["pairs"] > 0
+    a = np.load(info.root / info.units("test")[-1]["dir"] / "test" / "gt_pairs.npy")
+    b = np.load(ref.root / ref.units("test")[-1]["dir"] / "test" / "gt_pairs.npy")
+    np.testing.assert_array_equal(a[["keypoint", "volume"]], b[["keypoint", "volume"]])
+    # the truth beside the world: pairs mined through the fisheye LUT from the INS are mostly right
+    # (what the INS error costs grows with the focal length in pixels)
+    precision = json.loads((ref.root / "report.json").read_text())["precision"]["occlusion_on"]
+    assert precision["pairs"] > 50 and precision["precision"] > 0.75
+
+    ckpt = _train_and_calibrate(info.root, tmp_path / "train", calibration_stride=1)
+    ev_out = tmp_path / "eval"
+    assert E.main(["--dataset", str(info.root), "--checkpoint", str(ckpt), "--estimator", "vote",
+                   "--protocols", "honest,oracle", "--frame-stride", "100", "--out", str(ev_out),
+                   "--no-progress"]) == 0
+    res = json.loads((ev_out / "results.json").read_text())
+    assert res["by_estimator"]["vote"]["honest"]["frames"] == 2      # one per held-out test submap
+    shapes = []
+    for source in (runs, ["--world", str(tiny_world.path)]):
+        out = tmp_path / f"demo{len(shapes)}"
+        assert demo.main(source + ["--checkpoint", str(ckpt), "--estimator", "vote", "--max-frames", "1",
+                                  "--out", str(out), "--no-progress"]) == 0
+        shapes.append(_shape(json.loads((out / "results.json").read_text())))
+    assert shapes[0] == shapes[1]

@@ -56,12 +56,17 @@ class TestQuery:
     def image(self) -> np.ndarray:
         return open_source(self._world_path).run(self.run).image(self.camera, self.timestamp)
 
-    def patches(self) -> np.ndarray:
-        """uint8 (P, 3, 128, 128): the patch of every keypoint (cropped now, or read from the cache)."""
+    def patches(self, rows: np.ndarray | None = None) -> np.ndarray:
+        """uint8 (P, 3, 128, 128): the patch of every keypoint (cropped now, or read from the cache);
+        with ``rows``, only those keypoints' patches (len(rows), 3, 128, 128), in that order."""
         if self._cache is not None and self._cache.exists():
             a = _load_npy(self._cache)
             if a.shape[0] == len(self.keypoints):
-                return a
+                return a if rows is None else a[np.asarray(rows, np.int64)]
+        if rows is not None:   # a few keypoints of an image: crop only those, cache nothing
+            rows = np.asarray(rows, np.int64)
+            return mining.crop_patches(self.image(), self.keypoints[rows, :2], self.sides[rows],
+                                       self._patch_size)
         out = mining.crop_patches(self.image(), self.keypoints[:, :2], self.sides, self._patch_size)
         if self._cache is not None:
             self._cache.parent.mkdir(parents=True, exist_ok=True)
