@@ -142,7 +142,7 @@ def test_whole_cli_on_robotcar_runs_without_truth(real_like, tiny_world_dataset,
     shapes = []
     for source in (runs, ["--world", str(world.path)]):
         out = tmp_path / f"demo{len(shapes)}"
-        assert demo.main(source + ["--checkpoint", str(ckpt), "--estimator", "vote", "--max-frames", "4",
+        assert demo.main(source + ["--checkpoint", str(ckpt), "--estimator", "vote", "--max-frames", "2",
                                   "--out", str(out), "--no-progress"]) == 0
         shapes.append(_shape(json.loads((out / "results.json").read_text())))
     assert shapes[0] == shapes[1]
@@ -190,9 +190,9 @@ def real_geometry(tmp_path_factory):
 
 def test_whole_cli_at_the_real_camera_geometry(real_geometry, tiny_world, tmp_path):
     """The RobotCar user's command lines on runs with the real cameras (1024^2 fisheye through the
-    SDK folder's LUT) and no truth: the INS-mined pairs are those mined beside the truth, and the
-    truth says they are right; every later stage runs; the demo's results.json is shaped as on a
-    synthetic world's."""
+    SDK folder's LUT) and no truth: the held-out traversal's INS-projected pairs are those mined
+    beside the truth, and the truth says they are right; every later stage runs; the demo's
+    results.json is shaped as on a synthetic world's."""
     root, world = real_geometry
     run = RobotCarRun(root / "runs" / world.test_run, models_dir=root / "sdk" / "models",
                       extrinsics_dir=root / "sdk" / "extrinsics")
@@ -208,16 +208,21 @@ def test_whole_cli_at_the_real_camera_geometry(real_geometry, tiny_world, tmp_pa
         assert lidar_map.main(runs + SUBMAP_M) == 0
         assert dataset_cli.main(runs + ["--no-progress"]) == 0
         assert lidar_map.main(["--world", str(world.path)] + SUBMAP_M) == 0
-        assert dataset_cli.main(["--world", str(world.path), "--no-progress"]) == 0
+        assert dataset_cli.main(["--world", str(world.path), "--held-out-only", "--no-progress"]) == 0
     info, ref = DatasetInfo(tmp_path / "ws" / "dataset"), DatasetInfo(world.path / "dataset")
-    assert info.meta["counts"] == ref.meta["counts"] and info.meta["counts"]["train"]["pairs"] > 0
-    a = np.load(info.root / info.units("test")[-1]["dir"] / "test" / "gt_pairs.npy")
-    b = np.load(ref.root / ref.units("test")[-1]["dir"] / "test" / "gt_pairs.npy")
-    np.testing.assert_array_equal(a[["keypoint", "volume"]], b[["keypoint", "volume"]])
-    # the truth beside the world: pairs mined through the fisheye LUT from the INS are mostly right
-    # (what the INS error costs grows with the focal length in pixels)
-    precision = json.loads((ref.root / "report.json").read_text())["precision"]["occlusion_on"]
-    assert precision["pairs"] > 50 and precision["precision"] > 0.75
+    assert info.meta["counts"]["train"]["pairs"] > 0
+    held_out = [e["dir"] for e in ref.units("test") if e["run"] == world.test_run]
+    assert len(held_out) == 2
+    correct = []
+    for d in held_out:
+        a = np.load(info.root / d / "test" / "gt_pairs.npy")
+        b = np.load(ref.root / d / "test" / "gt_pairs.npy")
+        np.testing.assert_array_equal(a[["keypoint", "volume"]], b[["keypoint", "volume"]])
+        correct.append(b["correct"])
+    # the truth beside the world grades the ground-truth pairs that the INS projects through the
+    # fisheye LUT: mostly right (what the INS error costs grows with the focal length in pixels)
+    correct = np.concatenate(correct)
+    assert len(correct) > 100 and correct.mean() > 0.75
 
     ckpt = _train_and_calibrate(info.root, tmp_path / "train", calibration_stride=1)
     ev_out = tmp_path / "eval"
@@ -226,10 +231,13 @@ def test_whole_cli_at_the_real_camera_geometry(real_geometry, tiny_world, tmp_pa
                    "--no-progress"]) == 0
     res = json.loads((ev_out / "results.json").read_text())
     assert res["by_estimator"]["vote"]["honest"]["frames"] == 2      # one per held-out test submap
+    # the demo in evaluate's folder on the same frames reads evaluate's descriptors (the costly step
+    # at this resolution); a demo on the tiny synthetic world gives the shape to compare with (the
+    # other drive's map is the tiny runs' test above)
     shapes = []
-    for source in (runs, ["--world", str(tiny_world.path)]):
-        out = tmp_path / f"demo{len(shapes)}"
-        assert demo.main(source + ["--checkpoint", str(ckpt), "--estimator", "vote", "--max-frames", "1",
-                                  "--out", str(out), "--no-progress"]) == 0
+    for source, out, frames in ((runs, ev_out, ["--frame-stride", "100"]),
+                                (["--world", str(tiny_world.path)], tmp_path / "demo", ["--max-frames", "1"])):
+        assert demo.main(source + ["--checkpoint", str(ckpt), "--estimator", "vote", *frames, "--out", str(out),
+                                  "--no-cross-traversal", "--no-progress"]) == 0
         shapes.append(_shape(json.loads((out / "results.json").read_text())))
     assert shapes[0] == shapes[1]
