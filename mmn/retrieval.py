@@ -164,7 +164,7 @@ def embed_test_data(model, dataset_root, traversal: str | None = None, frame_str
 
     ``patches`` "all" (default: what localisation needs) or "paired": only the patches of keypoints
     in a ground-truth pair are embedded, the other rows of ``patch_desc`` are NaN -- all that recall
-    and the match likelihood read, a few patches in a thousand of a real-resolution image. "paired"
+    and the match likelihood read, a small share of a real-resolution image's keypoints. "paired"
     reads the full cache when it exists and writes none.
     """
     if patches not in ("all", "paired"):
