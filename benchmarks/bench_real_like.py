@@ -73,7 +73,7 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=3, help="traversals (3: two mapped, one held out)")
     ap.add_argument("--frame-stride", type=int, default=8,
                     help="evaluate every n-th held-out query image (8; the cost is per image)")
-    ap.add_argument("--workers", type=int, default=2, help="local processes of map and dataset (2)")
+    ap.add_argument("--workers", type=int, default=2, help="local processes of the dataset stage (2)")
     ap.add_argument("--no-scaling", action="store_true", help="skip mining with 1 process and on Dask")
     ap.add_argument("--no-breakdown", action="store_true", help="skip the per-query cost breakdown")
     ap.add_argument("--keep", action="store_true", help="keep the work folder")
