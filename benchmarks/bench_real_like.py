@@ -184,7 +184,6 @@ def _breakdown(info: DatasetInfo, results: dict) -> None:
     """The cost of one held-out query image at the real resolution, step by step."""
     import torch
 
-    from mmn import mining
     from mmn.checkpoint import load_checkpoint, resolve_checkpoint
     from mmn.dataset import load_test_queries
     from mmn.precision import bf16_is_fast
@@ -202,8 +201,8 @@ def _breakdown(info: DatasetInfo, results: dict) -> None:
         timed[name] = time.perf_counter() - t
         return out
 
-    image = clock("image", q.image)
-    patches = clock("crop", lambda: mining.crop_patches(image, q.keypoints[:, :2], q.sides, q._patch_size))
+    clock("image", q.image)
+    patches = clock("crop", q.patches)            # reads the image again: a few hundredths of a second
     with torch.no_grad():
         clock("patches fp32", lambda: model.embed_patches(patches, batch_size=64))
         if bf16_is_fast():

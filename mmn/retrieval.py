@@ -190,18 +190,12 @@ def embed_test_data(model, dataset_root, traversal: str | None = None, frame_str
                              len(first.points3d), dim)
         if cached is not None:
             vol, pats = cached
-        elif patches == "paired":
-            vol = _embed(model.embed_volumes, first.volumes, dim, batch_size, precision)
-            pats = [_embed_paired(model, q, dim, batch_size, precision)
-                    for q in progress(queries, desc=f"paired patches {run} {submap}", leave=False,
-                                      disable=quiet)]
         else:
             vol = _embed(model.embed_volumes, first.volumes, dim, batch_size, precision)
-            pats = [_embed(model.embed_patches, q.patches() if len(q.keypoints) else [], dim, batch_size,
-                           precision)
-                    for q in progress(queries, desc=f"patches {run} {submap}", leave=False,
-                                      disable=quiet)]
-            if path is not None:
+            embed_query, what = (_embed_paired, "paired patches") if patches == "paired" else (_embed_query, "patches")
+            pats = [embed_query(model, q, dim, batch_size, precision)
+                    for q in progress(queries, desc=f"{what} {run} {submap}", leave=False, disable=quiet)]
+            if path is not None and patches == "all":
                 offsets = np.cumsum([0] + [len(p) for p in pats])
                 with atomic_path(path) as tmp:
                     np.savez(tmp, volume_desc=vol, offsets=offsets,
@@ -210,6 +204,12 @@ def embed_test_data(model, dataset_root, traversal: str | None = None, frame_str
         yield SubmapDescriptors(run=run, submap=int(submap), points3d=first.points3d,
                                 labels3d=first.labels3d, volume_desc=vol, queries=queries,
                                 patch_desc=pats, frames_total=total, from_cache=cached is not None)
+
+
+def _embed_query(model, query, dim: int, batch_size: int, precision: str) -> np.ndarray:
+    """(P, D) descriptors of every keypoint of a query ((0, D) for none)."""
+    return _embed(model.embed_patches, query.patches() if len(query.keypoints) else [], dim, batch_size,
+                  precision)
 
 
 def _embed_paired(model, query, dim: int, batch_size: int, precision: str) -> np.ndarray:
