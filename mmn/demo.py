@@ -131,7 +131,7 @@ def run_demo(preset: str = DEFAULT_PRESET, seed: int = 0, out=None, checkpoint=N
     ev.info["total_time_s"] = time.perf_counter() - t0
     results = write_outputs(ev, out)
     for e in ev.estimators:
-        log(f"\nLocalisation on the held-out traversal {ev.info['traversal']} ({e}, top-{ev.info['settings']['k']}):\n")
+        log(f"\nLocalisation on the held-out traversal {ev.info['traversal']} ({e}, top-{ev.k_of(e)}):\n")
         log(ev.table(e, markdown=False))
         s = results["by_estimator"][e]
         if "honest" in s:
@@ -155,7 +155,7 @@ def run_demo(preset: str = DEFAULT_PRESET, seed: int = 0, out=None, checkpoint=N
     if honest.get("frames_with_4_correct") is not None:
         log(f"honest candidates: {honest['frames_with_4_correct']} of {honest['frames']} images "
             f"({100 * honest['frames_with_4_correct_rate']:.1f} %) have >= 4 correct matches among their "
-            f"top-{ev.info['settings']['k']} candidates (the most PnP-RANSAC can localise; vote also "
+            f"top-{ev.k_of()} candidates ({ev.estimators[0]}; the most PnP-RANSAC can localise; vote also "
             f"scores poses with every descriptor rank)")
     if ev.info.get("vote"):
         v = ev.info["vote"]
@@ -186,7 +186,9 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     ap.add_argument("--estimator", default=",".join(DEFAULT_ESTIMATORS),
                     help="comma-separated estimators: vote (gravity-aware pose voting), magsac, epnp "
                     f"(the paper's); the first is results.json's 'protocols' (default {','.join(DEFAULT_ESTIMATORS)})")
-    ap.add_argument("--k", type=int, default=None, help="top-K candidates per patch (default: settings)")
+    ap.add_argument("--k", type=int, default=None,
+                    help="top-K candidates per patch for every estimator (default: the settings' k, "
+                         "and their vote_k for vote)")
     ap.add_argument("--localization-preset", dest="settings", default=None,
                     choices=configs.names("localization"), help="named localisation settings (default kit)")
     ap.add_argument("--settings", dest="settings", help=argparse.SUPPRESS)   # the name before

@@ -82,6 +82,11 @@ class Evaluation:
         return [p for p in self.protocols
                 if not (p in CROSS_PROTOCOLS and cross is not None and estimator not in cross)]
 
+    def k_of(self, estimator: str | None = None) -> int:
+        """The candidates per patch ``estimator`` took (default: the first estimator's)."""
+        est = estimator or self.estimators[0]
+        return int(self.info.get("k_by_estimator", {}).get(est, self.info["settings"]["k"]))
+
     def summaries(self, estimator: str | None = None) -> dict[str, dict]:
         """``{protocol: summary}`` for one estimator (default: the first)."""
         est = estimator or self.estimators[0]
@@ -333,6 +338,7 @@ def evaluate(dataset_root, model, *, traversal: str | None = None,
             "frames_total": frames_total, "frames_evaluated": evaluated, "frame_stride": int(frame_stride),
             "protocols": list(protocols) + (list(CROSS_PROTOCOLS) if cross is not None else []),
             "estimators": list(estimators), "settings": cfg.to_dict(),
+            "k_by_estimator": {e: cfg.k_for(e) for e in estimators},
             "cross_traversal": None if cross is None else cross.info(),
             "cross_estimators": None if cross is None else list(cross_estimators),
             "reference_pose": "INS pose of the query in the submap frame (as the paper)",
@@ -485,7 +491,9 @@ def build_parser(prog: str | None = None):
         prog=prog, description="Top-K recall and camera localisation on the held-out test data "
         "(honest and paper protocols, oracle / random / SIFT-map baselines).")
     add_input_arguments(ap)
-    ap.add_argument("--k", type=int, default=None, help="top-K candidates per patch (default 5)")
+    ap.add_argument("--k", type=int, default=None,
+                    help="top-K candidates per patch for every estimator (default: the settings' k, "
+                         "and their vote_k for vote)")
     ap.add_argument("--estimator", default="magsac",
                     help="comma-separated: magsac, epnp, vote (gravity-aware pose voting; default magsac)")
     ap.add_argument("--likelihood", default=None,
@@ -549,7 +557,7 @@ def main(argv=None, prog: str | None = None) -> int:
         ev.info["paper_exact"] = True
     results = write_outputs(ev, out)
     for e in ev.estimators:
-        print(f"\n{e}, top-{ev.info['settings']['k']}, {ev.info['frames_evaluated']} of "
+        print(f"\n{e}, top-{ev.k_of(e)}, {ev.info['frames_evaluated']} of "
               f"{ev.info['frames_total']} frames:\n")
         print(ev.table(e, markdown=False))
     if args.paper_exact:

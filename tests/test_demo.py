@@ -93,6 +93,13 @@ def test_results_json_shape(demo_run):
     assert honest["frames_with_4_correct"] == reachable
     assert honest["frames_with_4_correct_rate"] == pytest.approx(reachable / n)
     assert f"honest candidates: {reachable} of {n} images" in log
+    # each estimator took its own K: the settings' vote_k for vote, k for magsac
+    ks = on_disk["info"]["k_by_estimator"]
+    assert ks == {e: FAST.k_for(e) for e in demo.DEFAULT_ESTIMATORS} and ks["vote"] != ks["magsac"]
+    for r in records:
+        if r["protocol"] == "honest" and r["frame"]["num_volumes"] >= max(ks.values()):
+            assert r["num_correspondences"] == r["frame"]["num_patches"] * ks[r["estimator"]]
+    assert f"(vote, top-{ks['vote']})" in log and f"(magsac, top-{ks['magsac']})" in log
     # the vote estimator's priors are recorded: the rig's camera height, measured on mapping runs
     vote = on_disk["info"]["vote"]
     assert 0.5 < vote["camera_height_m"] < 3.0

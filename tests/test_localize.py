@@ -473,9 +473,42 @@ def test_settings_and_scaled_threshold():
     assert L.get_settings({"k": 2}).k == 2
     assert L.get_settings(None) == configs.get("localization", L.DEFAULT_SETTINGS)
     assert "sampler" not in s.estimator_options("epnp", K) and s.estimator_options("magsac", K)["sampler"]
-    for bad in ("nope", {"k": 0}, {"sampler": "lo"}):
+    for bad in ("nope", {"k": 0}, {"sampler": "lo"}, {"vote_k": 0}):
         with pytest.raises((ConfigError, TypeError)):
             L.get_settings(bad)
+
+
+def test_the_vote_estimator_takes_its_own_k():
+    s = L.LocalizationSettings(k=5, vote_k=10)
+    assert (s.k_for("magsac"), s.k_for("epnp"), s.k_for("vote")) == (5, 5, 10)
+    assert s.max_k(("magsac",)) == 5 and s.max_k(("magsac", "vote")) == 10
+    assert L.LocalizationSettings(k=3).k_for("vote") == 3                  # no vote_k: the common K
+    # a K override without a vote_k one is every estimator's K; with one, each keeps its own
+    assert L.get_settings(s, k=7).k_for("vote") == 7
+    assert L.get_settings(s, k=7, vote_k=2).k_for("vote") == 2
+    assert L.get_settings(s, ratio=0.9).k_for("vote") == 10
+
+
+def test_estimators_with_different_k_get_what_they_would_get_alone():
+    """One retrieval at the largest K, each estimator on its own first K columns: the records are
+    those of separate runs at each estimator's K."""
+    sq = L.synthetic_query(seed=2, key=0, num_patches=120, num_volumes=300, num_visible=150)
+    q = _FakeQuery(sq)
+    pd, vd = _descriptors(sq)
+    protocols = ("honest", "random", "oracle", "paper")
+    mixed = L.localize_test_query(q, pd, vd, protocols=protocols, estimators=("magsac", "vote"),
+                                  settings=L.LocalizationSettings(k=2, vote_k=4))
+    assert [(r.protocol, r.estimator) for r in mixed] == [(p, e) for p in protocols for e in ("magsac", "vote")]
+    for est, k in (("magsac", 2), ("vote", 4)):
+        alone = L.localize_test_query(q, pd, vd, protocols=protocols, estimators=(est,),
+                                      settings=L.LocalizationSettings(k=k))
+        got = [r for r in mixed if r.estimator == est]
+        for a, b in zip(got, alone):
+            da, db = a.to_dict(), b.to_dict()
+            da.pop("time_s", None), db.pop("time_s", None)
+            assert da == db, (est, a.protocol)
+    honest = {r.estimator: r for r in mixed if r.protocol == "honest"}
+    assert honest["magsac"].num_correspondences == 2 * 120 and honest["vote"].num_correspondences == 4 * 120
 
 
 def test_sift_map_topk_takes_the_nearest_descriptor_per_keypoint():

@@ -290,7 +290,7 @@ def analyze_frame(fi: FrameInputs, patch_desc: np.ndarray, volume_desc: np.ndarr
     cfg = None
     if settings is not None:
         cfg = get_settings(settings, k=k)
-        k = cfg.k
+        k = cfg.k_for(estimator)
     k = DEFAULT_K if k is None else int(k)
 
     P, M = len(fi.kp2d), len(fi.points3d)
@@ -739,7 +739,7 @@ def analyze(dataset, checkpoint=None, *, model=None, descriptors: Iterable | Non
     config = {"dataset": str(info.root), "world": str(info.world_path), "checkpoint": ckpt_name,
               "traversal": traversal or info.meta["world"].get("test_run"),
               "frame_stride": int(frame_stride),
-              "k": int(cfg_settings.k if cfg_settings is not None else (k or DEFAULT_K)),
+              "k": int(cfg_settings.k_for(estimator) if cfg_settings is not None else (k or DEFAULT_K)),
               "settings": None if cfg_settings is None else cfg_settings.to_dict(),
               "estimator": estimator,
               "estimator_options": estimator_options, "vote": vote_info,

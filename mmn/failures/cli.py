@@ -33,7 +33,9 @@ def main(argv=None, prog=None) -> int:
                    help="named localisation settings (default: the evaluation's default); 'none' for "
                         "plain top-K with the estimator's options")
     p.add_argument("--settings", dest="settings", help=argparse.SUPPRESS)   # the name before
-    p.add_argument("--k", type=int, default=None, help="candidates per patch (default: the settings')")
+    p.add_argument("--k", type=int, default=None,
+                   help="top-K candidates per patch for every estimator (default: the settings' k, "
+                        "and their vote_k for vote)")
     p.add_argument("--estimator", default=DEFAULT_ESTIMATOR, choices=tuple(ESTIMATORS),
                    help=f"pose estimator ({DEFAULT_ESTIMATOR}: gravity-aware pose voting, the demo's; "
                         "magsac/epnp: PnP + RANSAC)")

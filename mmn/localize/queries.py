@@ -42,7 +42,8 @@ def localize_test_query(query, patch_desc: np.ndarray, volume_desc: np.ndarray, 
     """One :class:`mmn.dataset.TestQuery` through every protocol and estimator -> frame records.
 
     Retrieval: top-K of the patch descriptors among the submap's volume descriptors (squared L2),
-    the same for every protocol that uses it. ``sift_map`` is needed for the ``sift_map`` protocol,
+    the same for every protocol that uses it; each estimator takes its own first K columns
+    (:meth:`mmn.localize.LocalizationSettings.k_for`). ``sift_map`` is needed for the ``sift_map`` protocol,
     ``vote`` (the submap's :class:`VoteContext`) for the ``vote`` estimator (and its ``prior``
     floor, :mod:`mmn.localize.prior`): the query's up
     direction comes from its INS attitude (roll and pitch only, what an IMU measures); with a match
@@ -59,15 +60,20 @@ def localize_test_query(query, patch_desc: np.ndarray, volume_desc: np.ndarray, 
     meta = {"traversal": query.run, "submap": int(query.submap), "camera": query.camera,
             "timestamp": int(query.timestamp), "image_id": query.image_id,
             "num_patches": P, "num_volumes": M, "num_gt_pairs": int(len(gt))}
+    k_max = cfg.max_k(estimators)
     if M and P:
-        idx, dist = top_k(patch_desc, volume_desc, cfg.k)
+        idx, dist = top_k(patch_desc, volume_desc, k_max)
     else:
         idx, dist = np.zeros((P, 0), np.int64), np.zeros((P, 0))
     mask = None
     if cfg.mutual_k and idx.shape[1]:
         mask = mutual_mask(patch_desc, volume_desc, idx, cfg.mutual_k)
+    # estimators that take the same K share one set of correspondences (the first K columns)
+    by_k: dict[int, list[str]] = {}
+    for est in estimators:
+        by_k.setdefault(cfg.k_for(est), []).append(est)
     out = []
-    sift_dist = None
+    sift_dist = sift_idx = None
     for protocol in protocols:
         if protocol == "prior":          # no correspondences: a pose drawn from the priors
             for est in estimators:
@@ -79,30 +85,42 @@ def localize_test_query(query, patch_desc: np.ndarray, volume_desc: np.ndarray, 
                 raise ConfigError("the sift_map protocol needs a SiftMap (build_sift_map)")
             qd = query_sift_descriptors(query)
             sift_dist = sift_map_distances(qd, sift_map, M)
-            sidx, sdist = sift_map_topk(qd, sift_map, M, cfg.k, distances=sift_dist)
-            corr = build_correspondences("sift_map", sidx, sdist, kp2d, kp3d, gt,
-                                         ratio=cfg.ratio if sidx.shape[1] >= 2 else None,
-                                         mask=np.isfinite(sdist))
-        elif protocol in ("honest", "random"):
-            corr = build_correspondences(protocol, idx, dist, kp2d, kp3d, gt, k=cfg.k,
-                                         ratio=cfg.ratio if min(cfg.k, M) >= 2 else None,
-                                         mask=mask if protocol == "honest" else None,
-                                         seed=seed, key=query.image_id)
-        else:
-            corr = build_correspondences(protocol, idx, dist, kp2d, kp3d, gt, k=cfg.k)
-        for est in estimators:
-            opts = cfg.estimator_options(est, query.K)
-            if protocol not in HONEST_PROTOCOLS:
-                opts.pop("min_inliers", None)
-            prior = None
-            if est in PRIOR_ESTIMATORS and vote is not None:
-                prior = vote.prior(query, patch_desc if protocol == "honest" else None, volume_desc,
-                                   random_key=query.image_id if protocol == "random" else None, seed=seed,
-                                   sift_distances=sift_dist if protocol == "sift_map" else None)
-            out.append(localize_frame(corr, query.K, est, T_world_camera_true=query.T_submap_camera,
-                                      seed=derive_seed(seed, "pnp", protocol, query.image_id) % (2**31),
-                                      frame=meta, prior=prior, **opts))
+            sift_idx = sift_map_topk(qd, sift_map, M, k_max, distances=sift_dist)
+        records = {}
+        for k, group in by_k.items():
+            if protocol == "sift_map":
+                sidx, sdist = sift_idx[0][:, :k], sift_idx[1][:, :k]
+                corr = build_correspondences("sift_map", sidx, sdist, kp2d, kp3d, gt,
+                                             ratio=cfg.ratio if sidx.shape[1] >= 2 else None,
+                                             mask=np.isfinite(sdist))
+            elif protocol in ("honest", "random"):
+                corr = build_correspondences(protocol, idx, dist, kp2d, kp3d, gt, k=k,
+                                             ratio=cfg.ratio if min(k, M) >= 2 else None,
+                                             mask=mask if protocol == "honest" else None,
+                                             seed=seed, key=query.image_id)
+            else:
+                corr = build_correspondences(protocol, idx, dist, kp2d, kp3d, gt, k=k)
+            for est in group:
+                records[est] = _localize_one(query, corr, protocol, est, cfg, meta, seed, vote,
+                                             patch_desc, volume_desc, sift_dist)
+        out.extend(records[est] for est in estimators)
     return out
+
+
+def _localize_one(query, corr, protocol: str, est: str, cfg: LocalizationSettings, meta: dict, seed: int,
+                  vote, patch_desc, volume_desc, sift_dist) -> FrameRecord:
+    """One protocol's correspondences through one estimator (with the vote's prior where it needs one)."""
+    opts = cfg.estimator_options(est, query.K)
+    if protocol not in HONEST_PROTOCOLS:
+        opts.pop("min_inliers", None)
+    prior = None
+    if est in PRIOR_ESTIMATORS and vote is not None:
+        prior = vote.prior(query, patch_desc if protocol == "honest" else None, volume_desc,
+                           random_key=query.image_id if protocol == "random" else None, seed=seed,
+                           sift_distances=sift_dist if protocol == "sift_map" else None)
+    return localize_frame(corr, query.K, est, T_world_camera_true=query.T_submap_camera,
+                          seed=derive_seed(seed, "pnp", protocol, query.image_id) % (2**31),
+                          frame=meta, prior=prior, **opts)
 
 
 @dataclass

@@ -1,6 +1,7 @@
-"""The localisation settings that use no ground truth: :class:`LocalizationSettings` (K, PROSAC
-ordering, Lowe's ratio test, mutual nearest neighbours, the inlier threshold), registered as the
-``localization`` configurations of :mod:`mmn.configs`; :func:`get_settings`.
+"""The localisation settings that use no ground truth: :class:`LocalizationSettings` (K, the vote
+estimator's own K, PROSAC ordering, Lowe's ratio test, mutual nearest neighbours, the inlier
+threshold), registered as the ``localization`` configurations of :mod:`mmn.configs`;
+:func:`get_settings`.
 """
 
 from __future__ import annotations
@@ -20,8 +21,11 @@ from .estimators import PRIOR_ESTIMATORS
 class LocalizationSettings(Config):
     """How putative correspondences become a pose; every option uses descriptors only.
 
-    ``k``: candidates per patch (the paper's 5). ``sampler``: ``"prosac"`` tries the candidates
-    with the smallest descriptor distance first (MAGSAC only; EPnP samples uniformly).
+    ``k``: candidates per patch (the paper's 5). ``vote_k``: the ``vote`` estimator's own K (None:
+    ``k``): voting takes every candidate and scores each pose with every descriptor rank, so it can
+    use more candidates than RANSAC, whose budget falls with every wrong one (:meth:`k_for`).
+    ``sampler``: ``"prosac"`` tries the candidates with the smallest descriptor distance first
+    (MAGSAC only; EPnP samples uniformly).
     ``ratio``: Lowe's ratio test on the patch's first two candidate distances (None: off).
     ``mutual_k``: keep a candidate only when the patch is among the volume's ``mutual_k`` nearest
     patches (None: off). ``reproj_px``: the RANSAC inlier threshold; None keeps the estimator's
@@ -31,12 +35,23 @@ class LocalizationSettings(Config):
     """
 
     k: int = 5
+    vote_k: int | None = None
     sampler: str = "uniform"
     ratio: float | None = None
     mutual_k: int | None = None
     reproj_px: float | str | None = None
     iterations: int | None = None
     min_inliers: int | None = None
+
+    def k_for(self, estimator: str) -> int:
+        """The candidates per patch that ``estimator`` takes (``vote_k`` for the prior estimators)."""
+        if estimator in PRIOR_ESTIMATORS and self.vote_k is not None:
+            return int(self.vote_k)
+        return int(self.k)
+
+    def max_k(self, estimators) -> int:
+        """The most candidates per patch any of ``estimators`` takes (what retrieval must return)."""
+        return max((self.k_for(e) for e in estimators), default=int(self.k))
 
     def reproj_for(self, K: np.ndarray) -> float | None:
         if self.reproj_px == "scaled":
@@ -54,21 +69,30 @@ class LocalizationSettings(Config):
         return {k: v for k, v in opts.items() if v is not None}
 
     def validate(self):
-        if self.k < 1 or self.sampler not in ("uniform", "prosac"):
-            raise ConfigError(f"bad localisation settings {self}: need k >= 1, sampler uniform/prosac")
+        if self.k < 1 or (self.vote_k is not None and self.vote_k < 1) \
+                or self.sampler not in ("uniform", "prosac"):
+            raise ConfigError(f"bad localisation settings {self}: need k >= 1, vote_k None or >= 1, "
+                              "sampler uniform/prosac")
 
 
 configs.register("localization", "paper", LocalizationSettings(),
                  "the authors': top-5, every candidate, uniform sampling, 8 px")
-configs.register("localization", "kit", LocalizationSettings(k=5, sampler="prosac"),
-                 "the kit's default, chosen on the validation slice (notebook 06): PROSAC ordering")
+configs.register("localization", "kit", LocalizationSettings(k=5, vote_k=15, sampler="prosac"),
+                 "the kit's default, chosen on the validation slice (notebook 06): PROSAC ordering, "
+                 "top-15 for the vote")
 #: The settings an evaluation uses when none are named.
 DEFAULT_SETTINGS = "kit"
 
 
 def get_settings(settings: str | LocalizationSettings | Mapping | None = None, **overrides) -> LocalizationSettings:
     """A :class:`LocalizationSettings` from a registered name (``mmn.configs.names("localization")``),
-    a dict, or as given; None fields of ``overrides`` are ignored."""
+    a dict, or as given; None fields of ``overrides`` are ignored. A ``k`` override without a
+    ``vote_k`` one sets every estimator's K (it clears ``vote_k``): ``--k 10`` means top-10 for all.
+
+    Example:
+        >>> get_settings("kit", k=10).k_for("vote")
+        10
+    """
     if settings is None:
         settings = DEFAULT_SETTINGS
     if isinstance(settings, str):
@@ -76,4 +100,6 @@ def get_settings(settings: str | LocalizationSettings | Mapping | None = None, *
     elif isinstance(settings, Mapping):
         settings = LocalizationSettings.from_dict(settings)
     overrides = {k: v for k, v in overrides.items() if v is not None}
+    if "k" in overrides and "vote_k" not in overrides:
+        overrides["vote_k"] = None
     return settings.replace(**overrides) if overrides else settings
