@@ -519,6 +519,12 @@ def build_parser(prog: str | None = None):
     ap.add_argument("--localization-preset", dest="settings", default=None,
                     choices=configs.names("localization"), help="named localisation settings (default kit)")
     ap.add_argument("--settings", dest="settings", help=argparse.SUPPRESS)   # the name before
+    ap.add_argument("--vote-refine-tilt", action=argparse.BooleanOptionalAction, default=None,
+                    help="vote: correct each pose's tilt within the IMU's stated accuracy (default: the "
+                         "settings')")
+    ap.add_argument("--vote-tilt-hypotheses", type=int, default=None,
+                    help="vote, with --vote-refine-tilt: also vote for this many up directions around the "
+                         "measured one (default: the settings')")
     add_cross_traversal_arguments(ap, default_on=False)
     ap.add_argument("--traversal", default=None,
                     help="test traversal: default the held-out one; 'all', 'mapping' or a run name")
@@ -539,6 +545,8 @@ def main(argv=None, prog: str | None = None) -> int:
     if args.paper_exact:
         check_paper_exact_dataset(info)
         protocols, estimators, args.settings, args.k = PAPER_EXACT_PROTOCOLS, ("epnp",), "paper", 5
+    settings = get_settings(args.settings, vote_refine_tilt=args.vote_refine_tilt,
+                            vote_tilt_hypotheses=args.vote_tilt_hypotheses)
     ckpt = resolve_checkpoint(args.checkpoint)
     model, _ = load_checkpoint(ckpt)
     limit_threads()
@@ -547,7 +555,7 @@ def main(argv=None, prog: str | None = None) -> int:
         likelihood = checkpoint_likelihood(ckpt, model)
     out = Path(args.out) if args.out else Path("runs") / f"evaluate-{info.world_path.name}"
     ev = evaluate(info.root, model, traversal=args.traversal, protocols=protocols, estimators=estimators,
-                  settings=args.settings, k=args.k, frame_stride=args.frame_stride,
+                  settings=settings, k=args.k, frame_stride=args.frame_stride,
                   cache_dir=out / "descriptors", show_progress=False if args.no_progress else None,
                   likelihood=likelihood, imu_tilt_sigma_deg=args.imu_tilt_sigma_deg,
                   cross_traversal=cross_traversal_config(args, estimators),

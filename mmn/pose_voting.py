@@ -329,7 +329,12 @@ class VoteConfig(Config):
     ``nms_bins`` headings / ``nms_cells`` cells). ``reproj_px`` the inlier threshold (the kit's
     ground-truth rule is 3 px). ``min_depth_m``/``max_depth_m`` bound the ray length; rays within
     ``min_elevation_deg`` of horizontal are not used (they cannot fix a position). ``min_support``
-    supporting matches needed to accept the pose.
+    supporting matches needed to accept the pose. ``refine_tilt``: each hypothesis' refinement also
+    corrects the up direction's tilt within the IMU's stated accuracy (:func:`vote_pose`'s
+    ``gravity_sigma_deg``; off, or a sigma of 0, keeps the up direction as measured), each pose's
+    score then adding the Gaussian log prior of its correction. ``tilt_hypotheses`` (with
+    ``refine_tilt``): the votes are also cast for that many up directions on a ring
+    ``tilt_hypothesis_sigmas`` sigma around the measured one, each with its own ``peaks``.
     """
 
     yaw_bins: int = 120
@@ -343,11 +348,18 @@ class VoteConfig(Config):
     min_elevation_deg: float = 1.5
     min_support: int = 4
     refine_support: bool = True
+    refine_tilt: bool = False
+    tilt_hypotheses: int = 0
+    tilt_hypothesis_sigmas: float = 1.5
 
     def validate(self):
         if not (self.yaw_bins >= 8 and self.cell_m > 0 and self.peaks >= 1 and self.reproj_px > 0
                 and 0 <= self.min_depth_m < self.max_depth_m and self.min_support >= 1):
             raise ConfigError(f"bad vote options {self}")
+        if self.tilt_hypotheses < 0 or (self.tilt_hypotheses and not self.refine_tilt) \
+                or not self.tilt_hypothesis_sigmas > 0:
+            raise ConfigError(f"bad vote options {self}: tilt_hypotheses >= 0 needs refine_tilt, "
+                              "tilt_hypothesis_sigmas > 0")
 
 
 @dataclass
@@ -357,13 +369,15 @@ class VotePrior:
     ``gravity_image`` the up direction in the query's image frame (its IMU: :func:`gravity_in_image`
     of the query's INS attitude), ``ground`` the submap's :class:`GroundModel`, ``camera_height_m``
     the camera's height above the ground (the rig, measured on the mapping traversals), ``verifier``
-    the :class:`RankVerifier` of this query (None: count inliers among the candidates).
+    the :class:`RankVerifier` of this query (None: count inliers among the candidates),
+    ``gravity_sigma_deg`` the IMU's stated roll and pitch accuracy (1 sigma; 0: exact).
     """
 
     gravity_image: np.ndarray
     ground: GroundModel
     camera_height_m: float
     verifier: RankVerifier | None = None
+    gravity_sigma_deg: float = 0.0
 
 
 @dataclass
@@ -397,28 +411,59 @@ def _project(R, c, X, K):
 
 
 def _pose(x, Ra, E):
-    """Image rotation and centre in the submap frame from (heading, aligned centre)."""
-    return E.T @ yaw_rotation(x[0]) @ Ra, E.T @ x[1:]
+    """Image rotation and centre in the submap frame from (heading, aligned centre[, tilt]).
+
+    A 6-vector's last two entries tilt the measured up direction (radians about the heading-0
+    aligned x and y axes): the correction to the IMU that :func:`_refine` may estimate.
+    """
+    R = yaw_rotation(x[0])
+    if len(x) > 4:
+        R = R @ rotation_from_axis_angle([x[4], x[5], 0.0])
+    return E.T @ R @ Ra, E.T @ x[1:4]
 
 
-def _refine4(x, Ra, E, X, uv, K, iterations: int = 5):
-    """Gauss-Newton on heading and centre (gravity stays fixed), Huber-weighted at 2 px."""
+def _refine(x, Ra, E, X, uv, K, tilt_sigma_rad: float = 0.0, iterations: int = 5):
+    """Gauss-Newton on heading and centre, Huber-weighted at 2 px; with ``tilt_sigma_rad`` > 0 also
+    on the up direction's tilt (a 6-vector), held near the IMU's by a Gaussian prior of that sigma
+    (the pixel residuals count as 1 px sigma). With 0 the up direction stays fixed (a 4-vector)."""
     x = np.asarray(x, np.float64).copy()
+    if tilt_sigma_rad > 0 and len(x) == 4:
+        x = np.r_[x, 0.0, 0.0]
+    n = len(x)
     for _ in range(iterations):
         def residual(p):
             R, c = _pose(p, Ra, E)
             pr, _ = _project(R, c, X, K)
-            return (pr - uv).ravel()
+            r = (pr - uv).ravel()
+            return np.r_[r, p[4:] / tilt_sigma_rad] if n > 4 else r
         r0 = residual(x)
-        J = np.stack([(residual(x + d) - r0) / 1e-6 for d in np.eye(4) * 1e-6], 1)
-        w = np.repeat(1.0 / np.maximum(1.0, np.abs(r0.reshape(-1, 2)).max(1) / 2.0), 2)
-        step = np.linalg.solve(J.T @ (J * w[:, None]) + 1e-6 * np.eye(4), J.T @ (w * r0))
+        J = np.stack([(residual(x + d) - r0) / 1e-6 for d in np.eye(n) * 1e-6], 1)
+        w = np.repeat(1.0 / np.maximum(1.0, np.abs(r0[:2 * len(X)].reshape(-1, 2)).max(1) / 2.0), 2)
+        w = np.r_[w, np.ones(n - 4)]
+        step = np.linalg.solve(J.T @ (J * w[:, None]) + 1e-6 * np.eye(n), J.T @ (w * r0))
         if not np.all(np.isfinite(step)):
             break
         x -= step
         if np.abs(step).max() < 1e-7:
             break
     return x
+
+
+def _tilt_log_prior(x, tilt_sigma_rad: float) -> float:
+    """The Gaussian log prior of a pose's tilt correction (0 for a 4-vector): a hypothesis that
+    must tilt the IMU's up direction far to fit its matches pays for it in the verifier's score."""
+    if len(x) <= 4 or tilt_sigma_rad <= 0:
+        return 0.0
+    return -0.5 * float(x[4] ** 2 + x[5] ** 2) / tilt_sigma_rad ** 2
+
+
+def _plausible(x_new, x_old, tilt_sigma_rad: float, max_move_m: float = 10.0,
+               max_tilt_sigmas: float = 5.0) -> bool:
+    """Whether a tilt-correcting refinement stayed near its start: with the up direction free, a
+    few wrong matches can pull Gauss-Newton far off (a pose that sees nothing scores 0, above
+    every wrong pose's negative score)."""
+    return bool(np.all(np.isfinite(x_new)) and np.linalg.norm(x_new[1:4] - x_old[1:4]) <= max_move_m
+                and np.hypot(x_new[4], x_new[5]) <= max_tilt_sigmas * tilt_sigma_rad)
 
 
 def _unique_matches(err, ok, patch, point):
@@ -431,36 +476,11 @@ def _unique_matches(err, ok, patch, point):
     return sel[np.sort(first)]
 
 
-def vote_pose(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, gravity_image: np.ndarray,
-              ground: GroundModel, camera_height_m: float, *, patch_ids: np.ndarray | None = None,
-              point_ids: np.ndarray | None = None, verifier: RankVerifier | None = None,
-              config: VoteConfig = VoteConfig()) -> VoteResult:
-    """Camera pose from putative correspondences, a known up direction and a known camera height.
-
-    ``points2d`` (N, 2) undistorted pixels and ``points3d`` (N, 3) submap points (the candidates),
-    ``gravity_image`` the up direction in the image frame (:func:`gravity_in_image`), ``ground`` the
-    submap's :class:`GroundModel` (its basis carries the submap's up direction), ``camera_height_m``
-    the camera's height above the ground. ``patch_ids``/``point_ids`` (N,) say which rows share a
-    patch or a 3D point (one vote per bin each: a 3D point that is every patch's candidate must
-    not outvote the rest). ``verifier`` scores the hypotheses (None: unique inliers among the
-    candidates). Deterministic; never raises on bad geometry (a failed :class:`VoteResult`).
-    """
-    cfg = config
-    p2 = np.asarray(points2d, np.float64).reshape(-1, 2)
-    p3 = np.asarray(points3d, np.float64).reshape(-1, 3)
-    n = len(p2)
-    patch = np.arange(n) if patch_ids is None else np.asarray(patch_ids, np.int64).ravel()
-    point = np.arange(n) if point_ids is None else np.asarray(point_ids, np.int64).ravel()
-    if len(p3) != n or len(patch) != n or len(point) != n:
-        raise ConfigError(f"points2d, points3d, patch_ids, point_ids must have the same length ({n})")
-    empty = np.zeros(0, np.int64)
-    if n == 0:
-        return VoteResult(None, None, empty, failure="too_few_correspondences", reason="no correspondences")
-    E = ground.E
-    Ra = rotation_to_z(gravity_image)
-    b = np.c_[(p2 - [K[0, 2], K[1, 2]]) / [K[0, 0], K[1, 1]], np.ones(n)]
-    a = (b / np.linalg.norm(b, axis=1, keepdims=True)) @ Ra.T     # bearings, gravity-aligned, heading 0
-    X = p3 @ E.T
+def _vote_peaks(a, X, ground: GroundModel, camera_height_m: float, h_cam: float, patch, point,
+                cfg: VoteConfig) -> list[tuple[int, int, int]]:
+    """The vote's peaks (heading bin, x cell, y cell), strongest first, for gravity-aligned
+    bearings ``a`` (N, 3; heading 0) and aligned points ``X`` (N, 3)."""
+    n = len(a)
     # ---- votes: for every heading, the camera centre on the plane ground + camera height
     T = cfg.yaw_bins
     th = (np.arange(T) + 0.5) * (2 * np.pi / T)
@@ -468,8 +488,6 @@ def vote_pose(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, gravity
     dx = a[:, :1] * cos - a[:, 1:2] * sin                              # (N, T)
     dy = a[:, :1] * sin + a[:, 1:2] * cos
     usable = np.abs(a[:, 2]) >= math.sin(math.radians(cfg.min_elevation_deg))
-    h_all = ground.height[np.isfinite(ground.height)]
-    h_cam = float(np.median(h_all)) + camera_height_m if len(h_all) else camera_height_m
     hc = np.full((n, T), h_cam)
     dz_safe = np.where(usable, a[:, 2], 1.0)[:, None]
     for _ in range(3):      # the plane's height follows the ground under the candidate centre
@@ -487,8 +505,7 @@ def vote_pose(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, gravity
           & (ix >= 0) & (iy >= 0) & (ix < nx) & (iy < ny))
     rows, ti = np.nonzero(ok)
     if not len(rows):
-        return VoteResult(None, None, empty, failure="no_solution",
-                          reason="no candidate ray meets the ground plane at camera height inside the map")
+        return []
     key = (ti * nx + ix[rows, ti]) * ny + iy[rows, ti]
     # one vote per (bin, 3D point) and per (bin, patch)
     _, keep = np.unique(key * (point.max() + 1) + point[rows], return_index=True)
@@ -517,12 +534,72 @@ def vote_pose(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, gravity
             peaks.append((int(t_), int(i_), int(j_)))
             if len(peaks) >= cfg.peaks:
                 break
+    return peaks
+
+
+def vote_pose(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, gravity_image: np.ndarray,
+              ground: GroundModel, camera_height_m: float, *, patch_ids: np.ndarray | None = None,
+              point_ids: np.ndarray | None = None, verifier: RankVerifier | None = None,
+              gravity_sigma_deg: float = 0.0, config: VoteConfig = VoteConfig()) -> VoteResult:
+    """Camera pose from putative correspondences, a known up direction and a known camera height.
+
+    ``points2d`` (N, 2) undistorted pixels and ``points3d`` (N, 3) submap points (the candidates),
+    ``gravity_image`` the up direction in the image frame (:func:`gravity_in_image`), ``ground`` the
+    submap's :class:`GroundModel` (its basis carries the submap's up direction), ``camera_height_m``
+    the camera's height above the ground. ``patch_ids``/``point_ids`` (N,) say which rows share a
+    patch or a 3D point (one vote per bin each: a 3D point that is every patch's candidate must
+    not outvote the rest). ``verifier`` scores the hypotheses (None: unique inliers among the
+    candidates). ``gravity_sigma_deg``: the up direction's stated accuracy (1 sigma of its roll and
+    of its pitch); the votes use the up direction as measured, and with ``config.refine_tilt`` and a
+    sigma > 0 every hypothesis' refinement also corrects its tilt under that Gaussian prior.
+    Deterministic; never raises on bad geometry (a failed :class:`VoteResult`).
+    """
+    cfg = config
+    if not (gravity_sigma_deg >= 0 and math.isfinite(gravity_sigma_deg)):
+        raise ConfigError(f"gravity_sigma_deg must be finite and >= 0, got {gravity_sigma_deg}")
+    tilt = math.radians(gravity_sigma_deg) if cfg.refine_tilt else 0.0
+    p2 = np.asarray(points2d, np.float64).reshape(-1, 2)
+    p3 = np.asarray(points3d, np.float64).reshape(-1, 3)
+    n = len(p2)
+    patch = np.arange(n) if patch_ids is None else np.asarray(patch_ids, np.int64).ravel()
+    point = np.arange(n) if point_ids is None else np.asarray(point_ids, np.int64).ravel()
+    if len(p3) != n or len(patch) != n or len(point) != n:
+        raise ConfigError(f"points2d, points3d, patch_ids, point_ids must have the same length ({n})")
+    empty = np.zeros(0, np.int64)
+    if n == 0:
+        return VoteResult(None, None, empty, failure="too_few_correspondences", reason="no correspondences")
+    E = ground.E
+    Ra = rotation_to_z(gravity_image)
+    b = np.c_[(p2 - [K[0, 2], K[1, 2]]) / [K[0, 0], K[1, 1]], np.ones(n)]
+    b /= np.linalg.norm(b, axis=1, keepdims=True)
+    X = p3 @ E.T
+    T = cfg.yaw_bins
+    th = (np.arange(T) + 0.5) * (2 * np.pi / T)
+    lo = ground.extent[0]
+    h_all = ground.height[np.isfinite(ground.height)]
+    h_cam = float(np.median(h_all)) + camera_height_m if len(h_all) else camera_height_m
+    # the measured up direction and, with tilt hypotheses, the same tilted by a few sigma
+    tilts = [(0.0, 0.0)]
+    if tilt > 0 and cfg.tilt_hypotheses:
+        ring = np.arange(cfg.tilt_hypotheses) * (2 * np.pi / cfg.tilt_hypotheses)
+        r_ = cfg.tilt_hypothesis_sigmas * tilt
+        tilts += [(r_ * math.cos(w), r_ * math.sin(w)) for w in ring]
+    hypotheses: list[tuple] = []
+    for tx, ty in tilts:
+        R_aligned = rotation_from_axis_angle([tx, ty, 0.0]) @ Ra if (tx or ty) else Ra
+        peaks = _vote_peaks(b @ R_aligned.T, X, ground, camera_height_m, h_cam, patch, point, cfg)
+        hypotheses += [(t_, i_, j_, tx, ty) for t_, i_, j_ in peaks]
+    if not hypotheses:
+        return VoteResult(None, None, empty, failure="no_solution",
+                          reason="no candidate ray meets the ground plane at camera height inside the map")
     # ---- verify every peak: refine heading and centre on its candidate inliers, then score
     best = None
-    for t_, i_, j_ in peaks:
+    for t_, i_, j_, tx, ty in hypotheses:
         cxy = lo + (np.array([i_, j_]) + 0.5) * cfg.cell_m
         gz = ground.height_at(cxy[None])[0]
         x = np.array([th[t_], *cxy, (gz if np.isfinite(gz) else h_cam - camera_height_m) + camera_height_m])
+        if tilt > 0:
+            x = np.r_[x, tx, ty]
         for thr in (4 * cfg.reproj_px, 2 * cfg.reproj_px, cfg.reproj_px):
             R, c = _pose(x, Ra, E)
             pr, z = _project(R, c, p3, K)
@@ -530,15 +607,20 @@ def vote_pose(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, gravity
             sel = _unique_matches(err, (err < thr) & (z > 0), patch, point)
             if len(sel) < 3:
                 break
-            x = _refine4(x, Ra, E, p3[sel], p2[sel], K)
+            x_new = _refine(x, Ra, E, p3[sel], p2[sel], K, tilt)
+            if tilt > 0 and not _plausible(x_new, x, tilt):
+                break
+            x = x_new
         R, c = _pose(x, Ra, E)
         if verifier is not None:
             score, sup = verifier.score(R, c, K, cfg.reproj_px, cfg.max_depth_m)
+            score += _tilt_log_prior(x, tilt)
             if cfg.refine_support and len(sup) >= 3:
-                x2 = _refine4(x, Ra, E, verifier.points3d[sup[:, 1]], verifier.keypoints[sup[:, 0]], K)
+                x2 = _refine(x, Ra, E, verifier.points3d[sup[:, 1]], verifier.keypoints[sup[:, 0]], K, tilt)
                 R2, c2 = _pose(x2, Ra, E)
                 score2, sup2 = verifier.score(R2, c2, K, cfg.reproj_px, cfg.max_depth_m)
-                if score2 > score:
+                score2 += _tilt_log_prior(x2, tilt)
+                if score2 > score and (tilt == 0 or _plausible(x2, x, tilt)):
                     x, R, c, score, sup = x2, R2, c2, score2, sup2
             support = len(sup)
         else:
@@ -556,7 +638,7 @@ def vote_pose(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, gravity
     err = np.linalg.norm(pr - p2, axis=1)
     inliers = _unique_matches(err, (err < cfg.reproj_px) & (z > 0), patch, point)
     res = VoteResult(R, c, inliers.astype(np.int64), score=float(score), support=int(support),
-                     hypotheses=len(peaks), support_pairs=sup)
+                     hypotheses=len(hypotheses), support_pairs=sup)
     if support < cfg.min_support:
         res.failure = "too_few_inliers"
         res.reason = (f"best pose has {support} supporting matches at {cfg.reproj_px:g} px, fewer than "

@@ -501,3 +501,45 @@ def test_vote_analysis_has_the_evaluations_pose(tiny_world_dataset):
         assert fa.record.status == ref.status and fa.record.num_inliers == ref.num_inliers
         assert (fa.record.t_m is None and ref.t_m is None) or fa.record.t_m == pytest.approx(ref.t_m)
     assert any(f.success for f in res.frames)          # the planted matches localise
+
+
+def test_vote_failures_split_into_search_misses_and_verification_losses(synthetic_result):
+    from mmn import pose_voting as V
+
+    st = V.synthetic_street(7, 30, 270)
+    g = np.random.default_rng(0)
+    q = g.uniform(0, 1, (len(st.points2d), len(st.points3d))).astype(np.float32)
+    rows = np.flatnonzero(st.correct)
+    q[rows, rows] = g.uniform(0, 0.01, len(rows))           # each correct match ranks its point first
+    lik = V.MatchLikelihood.fit(np.r_[g.uniform(0, 0.01, 500), g.uniform(0, 1, 100)])
+    ver = V.RankVerifier.from_quantiles(st.points2d, st.points3d, q, lik, st.image_size)
+
+    def camera(shift):                                       # submap <- camera of the true pose, moved
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = st.R_world_image, st.centre + np.asarray(shift, float)
+        return T @ np.linalg.inv(L.G_CAMERA_IMAGE)
+
+    def image_world(shift):
+        return np.linalg.inv(camera(shift) @ L.G_CAMERA_IMAGE)
+
+    kind, chosen, ref = F.split_vote_failure(ver, image_world([6.0, 3.0, 0.0]), camera([0, 0, 0]), st.K, {})
+    assert kind == "search_miss" and ref > chosen            # the truth scores higher: never proposed
+    kind, chosen, ref = F.split_vote_failure(ver, image_world([0, 0, 0]), camera([6.0, 3.0, 0.0]), st.K, {})
+    assert kind == "verification_loss" and chosen > ref      # the evidence favours the vote's pose
+    assert F.split_vote_failure(ver, None, camera([0, 0, 0]), st.K, {})[:2] == ("search_miss", None)
+    # RANSAC frames are not split; split vote frames are counted, tabled and serialised
+    assert synthetic_result.vote_misses is None and synthetic_result.summary["vote_misses"] is None
+    frames = list(synthetic_result.frames)
+    failed = [i for i, f in enumerate(frames) if not f.success]
+    for i, kind in zip(failed[:2], ("search_miss", "verification_loss")):
+        frames[i] = dataclasses.replace(frames[i], cause="estimator_failure", vote_miss=kind,
+                                        vote_score_chosen=1.0, vote_score_reference=2.0)
+    res = F.FailureAnalysis(frames=frames, config=synthetic_result.config, inputs=synthetic_result.inputs)
+    assert res.vote_misses == {"search_miss": 1, "verification_loss": 1}
+    assert res.summary["vote_misses"] == res.vote_misses and res.causes["estimator_failure"] == 2
+    table = res.cause_table()
+    assert "of which the vote's search_miss | 1 |" in table and "of which the vote's verification_loss | 1 |" in table
+    d = frames[failed[0]].to_dict()
+    assert d["vote_miss"] == "search_miss" and d["vote_score_reference"] == 2.0
+    json.dumps(d)
+    assert "search_miss" in frames[failed[0]].describe()

@@ -190,3 +190,61 @@ def test_vote_context_gravity_from_the_attitude_and_its_noise():
         g = imu.prior(q).gravity_image
         tilts.append(np.degrees(np.arccos(np.clip(g @ st.gravity_image, -1, 1))))
     assert np.sqrt(np.mean(np.square(tilts))) == pytest.approx(2.0 * np.sqrt(2.0), rel=0.1)
+
+
+def test_tilt_refinement_corrects_a_wrong_up_direction_within_its_stated_accuracy():
+    st = V.synthetic_street(3, 60, 240)
+    axis = np.cross(st.gravity_image, [1.0, 0.0, 0.0])
+    tilted = rotation_from_axis_angle(np.radians(2.0) * axis / np.linalg.norm(axis)) @ st.gravity_image
+    args = (st.points2d, st.points3d, st.K, tilted, st.ground, st.camera_height_m)
+    fixed = V.vote_pose(*args, gravity_sigma_deg=1.5)                     # refine_tilt off: as measured
+    refined = V.vote_pose(*args, gravity_sigma_deg=1.5, config=V.VoteConfig(refine_tilt=True))
+    assert fixed.failure is None and refined.failure is None
+    t_fixed, r_fixed = _errors(fixed.R_world_image, fixed.centre, st)
+    t_ref, r_ref = _errors(refined.R_world_image, refined.centre, st)
+    assert r_fixed > 1.5                                 # the measured up direction's error stays
+    assert r_ref < 0.5 * r_fixed and t_ref < 0.5 * t_fixed, (r_fixed, r_ref, t_fixed, t_ref)
+    assert st.correct[refined.inliers].sum() >= st.correct[fixed.inliers].sum()
+    # a sigma of 0 is the up direction as measured, bit for bit; a bad sigma is a ConfigError
+    zero = V.vote_pose(*args, gravity_sigma_deg=0.0, config=V.VoteConfig(refine_tilt=True))
+    assert np.array_equal(zero.R_world_image, fixed.R_world_image) and np.array_equal(zero.centre, fixed.centre)
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ConfigError):
+            V.vote_pose(*args, gravity_sigma_deg=bad)
+    # through the settings: the kit's option reaches the estimator
+    prior = V.VotePrior(tilted, st.ground, st.camera_height_m, gravity_sigma_deg=1.5)
+    opts = L.get_settings("paper", vote_refine_tilt=True).estimator_options("vote", st.K)
+    res = L.estimate_pose(st.points2d, st.points3d, st.K, "vote", prior=prior, **opts)
+    assert np.array_equal(res.T_image_world, refined.T_image_world)
+
+
+def test_tilt_hypotheses_vote_for_more_up_directions_and_stay_plausible():
+    with pytest.raises(ConfigError):
+        V.VoteConfig(tilt_hypotheses=4)                      # needs refine_tilt
+    with pytest.raises(ConfigError):
+        V.VoteConfig(refine_tilt=True, tilt_hypotheses=4, tilt_hypothesis_sigmas=0.0)
+    # a 3 deg tilt, stated as 2 deg (1 sigma), at 97 % outliers
+    st = V.synthetic_street(0, 30, 900)
+    ver, _ = _verifier_for(st)
+    axis = np.cross(st.gravity_image, [1.0, 0.0, 0.0])
+    tilted = rotation_from_axis_angle(np.radians(3.0) * axis / np.linalg.norm(axis)) @ st.gravity_image
+    args = (st.points2d, st.points3d, st.K, tilted, st.ground, st.camera_height_m)
+    one = V.vote_pose(*args, verifier=ver, gravity_sigma_deg=2.0, config=V.VoteConfig(refine_tilt=True))
+    five = V.vote_pose(*args, verifier=ver, gravity_sigma_deg=2.0,
+                       config=V.VoteConfig(refine_tilt=True, tilt_hypotheses=4))
+    assert one.hypotheses <= V.VoteConfig().peaks < five.hypotheses <= 5 * V.VoteConfig().peaks
+    for r in (one, five):
+        t, rot = _errors(r.R_world_image, r.centre, st)
+        assert r.failure is None and t < 0.5 and rot < 1.0, (t, rot)
+    # a street the vote cannot solve: its wrong matches once pulled a free-tilt refinement ~800 m
+    # off the map (a pose that sees nothing outscores every wrong one); refinements stay near
+    # their peak (10 m, 5 sigma of tilt), so the answer stays on the map
+    hard = V.synthetic_street(3, 30, 900)
+    ver, _ = _verifier_for(hard)
+    axis = np.cross(hard.gravity_image, [1.0, 0.0, 0.0])
+    tilted = rotation_from_axis_angle(np.radians(3.0) * axis / np.linalg.norm(axis)) @ hard.gravity_image
+    r = V.vote_pose(hard.points2d, hard.points3d, hard.K, tilted, hard.ground, hard.camera_height_m,
+                    verifier=ver, gravity_sigma_deg=2.0, config=V.VoteConfig(refine_tilt=True, tilt_hypotheses=4))
+    lo, hi = hard.ground.extent
+    aligned = hard.ground.E @ r.centre
+    assert np.all(aligned[:2] >= lo - 10) and np.all(aligned[:2] <= hi + 10), (aligned, lo, hi)

@@ -16,11 +16,11 @@ true poses and what is visible (notebook 07, ``python -m mmn failures``). The pa
 
 from ..errors import ConfigError
 from .rules import (CAUSES, CauseRules, DEFAULT_ESTIMATOR, DEFAULT_FRAME_STRIDE, DEFAULT_K, FLAGS,
-                    GROUP_COLORS, group_index, GROUP_NAMES, min_inlier_ratio)
+                    GROUP_COLORS, group_index, GROUP_NAMES, min_inlier_ratio, VOTE_MISSES)
 from .tables import format_cause_table, format_class_table, format_flag_table
 from .analysis import (analyze, analyze_frame, cause_counts, class_metrics, default_checkpoint,
                        FailureAnalysis, flag_prevalence, frame_inputs, FrameAnalysis, FrameInputs,
-                       project_true)
+                       project_true, split_vote_failure)
 from .figures import browse, plot_causes, plot_class_metrics, plot_query
 from .report import write_report
 from .cli import main
@@ -28,7 +28,7 @@ from .cli import main
 __all__ = [
     # rules
     "DEFAULT_FRAME_STRIDE", "DEFAULT_K", "DEFAULT_ESTIMATOR", "GROUP_NAMES", "GROUP_COLORS",
-    "CAUSES", "FLAGS", "group_index", "CauseRules", "min_inlier_ratio",
+    "CAUSES", "VOTE_MISSES", "split_vote_failure", "FLAGS", "group_index", "CauseRules", "min_inlier_ratio",
     # tables
     "format_class_table", "format_cause_table", "format_flag_table",
     # analysis

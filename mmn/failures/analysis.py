@@ -49,7 +49,8 @@ from ..errors import ConfigError, MissingFileError, MMNWarning
 from ..geometry import project_pinhole
 from ..lidar_map import load_map
 from ..localize import (build_correspondences, DEFAULT_IMU_TILT_SIGMA_DEG, DEFAULT_SETTINGS,
-                        estimate_pose, estimator_config, FrameRecord, get_settings, mutual_mask,
+                        estimate_pose, estimator_config, FrameRecord, G_CAMERA_IMAGE, get_settings,
+                        mutual_mask, vote_config, ESTIMATORS,
                         PAPER_GATE, pnp_pose_from_camera, pose_errors, PRIOR_ESTIMATORS,
                         mapping_camera_height, submap_ground, summarize, VoteContext)
 from ..pose_voting import checkpoint_likelihood, MatchLikelihood
@@ -57,7 +58,7 @@ from ..retrieval import embed_test_data, top_k
 from ..utils import derive_seed, progress
 from ..sources import open_source
 from .rules import (CauseRules, CAUSES, DEFAULT_ESTIMATOR, DEFAULT_FRAME_STRIDE, DEFAULT_K, FLAGS,
-                    group_index, GROUP_NAMES, min_inlier_ratio, SUCCESS_FLAGS)
+                    group_index, GROUP_NAMES, min_inlier_ratio, SUCCESS_FLAGS, VOTE_MISSES)
 from .tables import format_cause_table, format_class_table
 
 
@@ -201,6 +202,11 @@ class FrameAnalysis:
     evidence_exact: int | None = None
     evidence_near: int | None = None
     chance_pass: bool | None = None
+    #: the vote's estimator failures split (:data:`~mmn.failures.rules.VOTE_MISSES`): the kind and
+    #: the verifier's score of the chosen pose (None: no pose) and of the reference pose
+    vote_miss: str | None = None
+    vote_score_chosen: float | None = None
+    vote_score_reference: float | None = None
 
     @property
     def has_pose(self) -> bool:
@@ -220,7 +226,8 @@ class FrameAnalysis:
         d["num_inliers"] = int(self.inlier.sum())
         d["num_correct_inliers"] = self.num_correct_inliers
         d["num_support"] = None if self.support_pairs is None else int(len(self.support_pairs))
-        for k_ in ("evidence", "evidence_exact", "evidence_near", "chance_pass"):
+        for k_ in ("evidence", "evidence_exact", "evidence_near", "chance_pass", "vote_miss",
+                   "vote_score_chosen", "vote_score_reference"):
             d[k_] = getattr(self, k_)
         return d
 
@@ -237,7 +244,10 @@ class FrameAnalysis:
                     f"; evidence {self.evidence} pairs: {self.evidence_exact} correct (3 px), "
                     f"{self.evidence_near} near (truth)"),
                  f"  cause: {self.cause or ('CHANCE PASS -- ' + SUCCESS_FLAGS['chance_pass'] if self.chance_pass else '-')}"
-                 + (f" -- {CAUSES[self.cause]}" if self.cause in CAUSES else ""),
+                 + (f" -- {CAUSES[self.cause]}" if self.cause in CAUSES else "")
+                 + ("" if self.vote_miss is None else
+                    f"\n  the vote's {self.vote_miss}: verifier score {_score(self.vote_score_chosen)} at its "
+                    f"pose, {_score(self.vote_score_reference)} at the reference pose"),
                  f"  {self.num_patches} SIFT patches, {self.num_volumes} 3D keypoints in the submap, "
                  f"{'?' if self.num_visible_3d is None else self.num_visible_3d} visible",
                  f"  {self.num_candidates} candidates (top-K), "
@@ -253,6 +263,37 @@ class FrameAnalysis:
         on = [f for f, v in self.flags.items() if v]
         lines.append("  flags: " + (", ".join(on) if on else "none"))
         return "\n".join(lines)
+
+
+def _score(v: float | None) -> str:
+    return "– (no pose)" if v is None else f"{v:.1f}"
+
+
+def split_vote_failure(verifier, T_image_world, T_submap_camera_ref, K, options: dict):
+    """Which kind of the vote's failure (:data:`~mmn.failures.rules.VOTE_MISSES`) a frame is.
+
+    Both poses are scored by the frame's verifier as the vote scores its hypotheses (its pixel
+    threshold and depth range, from ``options``, the estimator's options).
+
+    Args:
+        verifier: the frame's :class:`mmn.pose_voting.RankVerifier`.
+        T_image_world: (4, 4) the vote's pose (None: it returned none).
+        T_submap_camera_ref: (4, 4) the reference camera pose in the submap.
+        K: (3, 3) the undistorted pinhole matrix.
+
+    Returns:
+        (kind, score of the vote's pose or None, score of the reference pose).
+    """
+    conf = vote_config(estimator_config("vote", **{k: v for k, v in options.items()
+                                                   if k in ESTIMATORS["vote"]}))
+    T_ref = np.asarray(T_submap_camera_ref, np.float64) @ G_CAMERA_IMAGE      # submap <- image
+    ref, _ = verifier.score(T_ref[:3, :3], T_ref[:3, 3], K, conf.reproj_px, conf.max_depth_m)
+    chosen = None
+    if T_image_world is not None:
+        T = np.linalg.inv(np.asarray(T_image_world, np.float64))
+        chosen, _ = verifier.score(T[:3, :3], T[:3, 3], K, conf.reproj_px, conf.max_depth_m)
+    kind = "search_miss" if chosen is None or ref > chosen else "verification_loss"
+    return kind, chosen, float(ref)
 
 
 def _shares(groups: np.ndarray) -> dict[str, float] | None:
@@ -412,6 +453,12 @@ def analyze_frame(fi: FrameInputs, patch_desc: np.ndarray, volume_desc: np.ndarr
             cause = "tree_dominated" if tree else "descriptor_failure"
         else:
             cause = "estimator_failure"
+    vote_miss = score_chosen = score_ref = None
+    verifier = getattr(prior, "verifier", None)
+    if cause == "estimator_failure" and estimator in PRIOR_ESTIMATORS and verifier is not None \
+            and fi.T_submap_camera is not None:
+        vote_miss, score_chosen, score_ref = split_vote_failure(verifier, res.T_image_world,
+                                                                fi.T_submap_camera, fi.K, options)
 
     return FrameAnalysis(
         index=int(index), image_id=fi.image_id, run=fi.run, submap=fi.submap, camera=fi.camera,
@@ -424,7 +471,8 @@ def analyze_frame(fi: FrameInputs, patch_desc: np.ndarray, volume_desc: np.ndarr
         gt_group3d=g3_all[gt[:, 1]] if len(gt) else np.zeros(0, np.int8), gt_group2d=gt_g2,
         gt_hit=gt_hit, visible_groups=vis_groups, chance=chance, T_est=T_est,
         support_pairs=support, evidence=evidence, evidence_exact=exact, evidence_near=near,
-        chance_pass=chance_pass)
+        chance_pass=chance_pass, vote_miss=vote_miss, vote_score_chosen=score_chosen,
+        vote_score_reference=score_ref)
 
 
 def _chance_terms(fi: FrameInputs, g2: np.ndarray, g3: np.ndarray) -> dict:
@@ -578,7 +626,15 @@ class FailureAnalysis:
         s = summarize(self.records)
         flags = [f.chance_pass for f in self.frames if f.success]
         s["chance_passes"] = None if any(v is None for v in flags) else int(sum(flags))
+        s["vote_misses"] = self.vote_misses
         return s
+
+    @property
+    def vote_misses(self) -> dict | None:
+        """The vote's estimator failures per kind (:data:`~mmn.failures.rules.VOTE_MISSES`); None
+        when no frame was split (RANSAC, or a vote without a verifier)."""
+        kinds = [f.vote_miss for f in self.frames if f.vote_miss is not None]
+        return {k: kinds.count(k) for k in VOTE_MISSES} if kinds else None
 
     @property
     def failed(self) -> list[FrameAnalysis]:

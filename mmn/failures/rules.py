@@ -18,7 +18,12 @@ prevalence of e.g. tree-dominated views among failed and successful frames can b
    estimator has no sampling budget): ``tree_dominated`` when at least ``tree_share`` of the SIFT
    keypoints or of the visible 3D keypoints lie on trees (the paper's case 1), else
    ``descriptor_failure``;
-5. ``estimator_failure`` -- enough correct candidates, yet no pose within the gate.
+5. ``estimator_failure`` -- enough correct candidates, yet no pose within the gate. For the vote
+   estimator with a verifier the failure is split (:data:`VOTE_MISSES`, ``FrameAnalysis.vote_miss``)
+   by scoring the reference pose with the frame's own verifier: ``search_miss`` when the reference
+   scores higher than the chosen pose (the verifier would have taken it; the voting never proposed
+   it), else ``verification_loss`` (the descriptor ranks favour a wrong pose). The reference is
+   scored as it is, unrefined, so search misses are if anything undercounted.
 
 **Chance passes.** A success is judged by its evidence: its inliers and, for the vote estimator,
 the support pairs its pose was verified and refined on. A pair is *correct* when its 3D keypoint
@@ -69,6 +74,13 @@ CAUSES = {
                           "estimator",
     "estimator_failure": "enough correct candidates (count and, for RANSAC, share), yet no pose "
                          "within the gate",
+}
+#: The two kinds of the vote estimator's ``estimator_failure`` (module docstring, rule 5).
+VOTE_MISSES = {
+    "search_miss": "the reference pose scores higher under the frame's verifier than the vote's pose: "
+                   "the voting never proposed it (the estimator's search is to blame)",
+    "verification_loss": "the vote's wrong pose scores at least as high as the reference pose: the "
+                         "descriptor ranks favour a wrong pose",
 }
 #: Flags evaluated on every frame (failed or not).
 FLAGS = ("empty_database", "few_patches", "few_3d_keypoints", "wall_dominated", "tree_dominated",

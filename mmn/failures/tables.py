@@ -10,7 +10,7 @@ from typing import Mapping
 import numpy as np
 
 from ..localize import PAPER_GATE
-from .rules import CAUSES
+from .rules import CAUSES, VOTE_MISSES
 
 
 def _fmt(v, fmt: str) -> str:
@@ -45,10 +45,17 @@ def format_cause_table(result) -> str:
     counts = result.causes
     failed = max(sum(counts.values()), 1)
     lines = ["| Cause | Failed frames | Share of failures | Rule | Example |", "|---|---:|---:|---|---|"]
+    split = getattr(result, "vote_misses", None)
     for cause, n in counts.items():
         ex = result.examples(cause, 1)
         lines.append(f"| {cause} | {n} | {100 * n / failed:.1f} % | {CAUSES.get(cause, 'no ground truth')} | "
                      f"{ex[0].image_id + ' [' + str(ex[0].index) + ']' if ex else '–'} |")
+        if cause == "estimator_failure" and split:
+            for kind, m in split.items():
+                ex = [f for f in result.failed if f.vote_miss == kind][:1]
+                lines.append(f"| &nbsp;&nbsp;of which the vote's {kind} | {m} | {100 * m / failed:.1f} % | "
+                             f"{VOTE_MISSES[kind]} | "
+                             f"{ex[0].image_id + ' [' + str(ex[0].index) + ']' if ex else '–'} |")
     n_ok = sum(f.success for f in result.frames)
     lines.append(f"| *(localised within {PAPER_GATE[0]:g} m / {PAPER_GATE[1]:g} deg)* | {n_ok} | – | – | "
                  f"{result.examples('success', 1)[0].image_id if n_ok else '–'} |")

@@ -139,7 +139,9 @@ class VoteContext:
     consumer-grade MEMS IMU's; 0 uses the INS attitude as it is. ``gravity_source``: the
     (R_submap_image, up) pair the up direction is measured from when the query is localised in
     another drive's submap (its own INS attitude and its own submap's up; None: the query's pose
-    and this submap's up).
+    and this submap's up). The prior states the IMU's accuracy (``imu_tilt_sigma_deg``, as on a spec
+    sheet) beside its up direction: the vote may correct each pose's tilt within it
+    (``LocalizationSettings.vote_refine_tilt``).
     """
 
     ground: Any
@@ -184,7 +186,8 @@ class VoteContext:
             if dist is not None:
                 verifier = RankVerifier.from_distances(kp, query.points3d, dist, self.likelihood,
                                                        query.image_size)
-        return VotePrior(gravity, self.ground, self.camera_height_m, verifier)
+        return VotePrior(gravity, self.ground, self.camera_height_m, verifier,
+                         float(self.imu_tilt_sigma_deg))
 
 
 def submap_ground(world_path, run: str, submap: int):

@@ -24,6 +24,9 @@ class LocalizationSettings(Config):
     ``k``: candidates per patch (the paper's 5). ``vote_k``: the ``vote`` estimator's own K (None:
     ``k``): voting takes every candidate and scores each pose with every descriptor rank, so it can
     use more candidates than RANSAC, whose budget falls with every wrong one (:meth:`k_for`).
+    ``vote_refine_tilt``: the vote's refinement also corrects each pose's tilt within the IMU's
+    stated accuracy (off: the up direction as measured); ``vote_tilt_hypotheses`` (with it): the
+    votes are also cast for that many up directions around the measured one (0: only it).
     ``sampler``: ``"prosac"`` tries the candidates with the smallest descriptor distance first
     (MAGSAC only; EPnP samples uniformly).
     ``ratio``: Lowe's ratio test on the patch's first two candidate distances (None: off).
@@ -42,6 +45,8 @@ class LocalizationSettings(Config):
     reproj_px: float | str | None = None
     iterations: int | None = None
     min_inliers: int | None = None
+    vote_refine_tilt: bool = False
+    vote_tilt_hypotheses: int = 0
 
     def k_for(self, estimator: str) -> int:
         """The candidates per patch that ``estimator`` takes (``vote_k`` for the prior estimators)."""
@@ -63,7 +68,8 @@ class LocalizationSettings(Config):
                 "min_inliers": self.min_inliers}
         if estimator in PRIOR_ESTIMATORS:       # its own 3 px default; no RANSAC iterations
             opts = {"reproj_px": None if self.reproj_px is None else opts["reproj_px"],
-                    "min_inliers": self.min_inliers}
+                    "min_inliers": self.min_inliers, "refine_tilt": bool(self.vote_refine_tilt),
+                    "tilt_hypotheses": int(self.vote_tilt_hypotheses)}
         if estimator == "magsac":
             opts["sampler"] = self.sampler
         return {k: v for k, v in opts.items() if v is not None}
