@@ -4,8 +4,8 @@
     python benchmarks/bench_localize.py --quick    # ~1 minute, fewer frames
     python benchmarks/bench_localize.py --quick --real [--world DIR] [--checkpoint PT]
 
-Three parts on synthetic data with a known camera pose (``mmn.localize.synthetic_*``), and with
-``--real`` a fifth on real test frames of a world (time per frame per estimator and K, the
+Five parts on synthetic data with a known camera pose (``mmn.localize.synthetic_*``), and with
+``--real`` a sixth on real test frames of a world (time per frame per estimator and K, the
 top-K search, building a SIFT map, describing a query with SIFT; ``vote`` with the checkpoint's
 match likelihood):
 
@@ -18,6 +18,8 @@ match likelihood):
    protocol), the number a ``min_inliers`` rejection threshold has to beat.
 4. Gravity-aware pose voting (``mmn.pose_voting``, estimator ``vote``) against MAGSAC on a
    synthetic street (40 correct matches, known up direction and camera height), 50-99.5 % outliers.
+5. The vote with an IMU's tilted up direction: as measured, with the tilt correction
+   (``refine_tilt``) and with four more up directions voted for (``tilt_hypotheses``).
 
 The descriptors are simulated, so the success rates say how the estimators cope with a given
 share of correct candidates, not how well the network retrieves.
@@ -142,6 +144,38 @@ def vote_sweep(frames: int) -> None:
         print(f"| {est} | " + " | ".join(cells) + " |")
 
 
+def tilt_sweep(frames: int) -> None:
+    from mmn import pose_voting as V
+    from mmn.geometry import rotation_from_axis_angle
+
+    sigma = 1.0
+    print(f"\n## 5. The vote's up direction from a tilted IMU ({frames} frames, 40 correct, 90 % outliers, "
+          f"roll and pitch errors {sigma:g} deg (1 sigma) each, stated as {sigma:g} deg; success = within "
+          "0.5 m / 2 deg; time against 'as measured' in this run)\n")
+    configs = [("as measured", {}), ("tilt correction", {"refine_tilt": True}),
+               ("tilt correction, 4 hypotheses", {"refine_tilt": True, "tilt_hypotheses": 4})]
+    rows = []
+    for name, opts in configs:
+        ok, times = 0, []
+        for i in progress(range(frames), desc=name, leave=False):
+            st = V.synthetic_street(i, 40, 360)
+            g = np.random.default_rng(1000 + i)
+            R_error = rotation_from_axis_angle(np.r_[np.radians(sigma) * g.normal(size=2), 0.0])
+            prior = V.VotePrior(R_error @ st.gravity_image, st.ground, st.camera_height_m,
+                                gravity_sigma_deg=sigma)
+            res = L.estimate_pose(st.points2d, st.points3d, st.K, "vote", prior=prior, **opts)
+            times.append(res.time_s)
+            if res.success:
+                T = res.T_world_camera()
+                R_true = st.R_world_image @ np.linalg.inv(L.G_CAMERA_IMAGE[:3, :3])
+                rot = np.degrees(np.arccos(np.clip((np.trace(T[:3, :3].T @ R_true) - 1) / 2, -1, 1)))
+                ok += bool(np.linalg.norm(T[:3, 3] - st.centre) < 0.5 and rot < 2.0)
+        rows.append((name, ok, float(np.median(times))))
+    print("| vote | success | median time | time ratio |\n|---|---:|---:|---:|")
+    for name, ok, t in rows:
+        print(f"| {name} | {ok}/{frames} | {1000 * t:.0f} ms | {t / rows[0][2]:.1f}x |")
+
+
 def real_frames(path, preset: str, seed: int, checkpoint, frames: int) -> None:
     """Time per frame on real test frames of a world: per estimator and K, honest protocol
     (descriptors from the checkpoint), plus retrieval, SIFT-map building and query SIFT."""
@@ -231,6 +265,7 @@ def main() -> None:
     query_sweep(frames)
     chance_consensus(frames)
     vote_sweep(max(3, frames // 2))
+    tilt_sweep(max(3, frames // 2))
     if args.real:
         real_frames(args.world, args.preset, args.seed, args.checkpoint, frames)
     print(f"\ntotal {time.perf_counter() - t0:.0f} s")
