@@ -459,9 +459,10 @@ def _tilt_log_prior(x, tilt_sigma_rad: float) -> float:
 
 def _plausible(x_new, x_old, tilt_sigma_rad: float, max_move_m: float = 10.0,
                max_tilt_sigmas: float = 5.0) -> bool:
-    """Whether a tilt-correcting refinement stayed near its start: with the up direction free, a
-    few wrong matches can pull Gauss-Newton far off (a pose that sees nothing scores 0, above
-    every wrong pose's negative score)."""
+    """Whether one tilt-correcting refinement moved its pose at most ``max_move_m`` from where it
+    started and kept the tilt within ``max_tilt_sigmas`` of the measured up direction: with the up
+    direction free, a few wrong matches can pull Gauss-Newton far off (a pose that sees nothing
+    scores 0, above every wrong pose's negative score)."""
     return bool(np.all(np.isfinite(x_new)) and np.linalg.norm(x_new[1:4] - x_old[1:4]) <= max_move_m
                 and np.hypot(x_new[4], x_new[5]) <= max_tilt_sigmas * tilt_sigma_rad)
 

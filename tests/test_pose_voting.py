@@ -237,8 +237,8 @@ def test_tilt_hypotheses_vote_for_more_up_directions_and_stay_plausible():
         t, rot = _errors(r.R_world_image, r.centre, st)
         assert r.failure is None and t < 0.5 and rot < 1.0, (t, rot)
     # a street the vote cannot solve: its wrong matches once pulled a free-tilt refinement ~800 m
-    # off the map (a pose that sees nothing outscores every wrong one); refinements stay near
-    # their peak (10 m, 5 sigma of tilt), so the answer stays on the map
+    # off the map (a pose that sees nothing outscores every wrong one); each refinement moves its
+    # pose at most 10 m and keeps the tilt within 5 sigma, so the answer stays on the map
     hard = V.synthetic_street(3, 30, 900)
     ver, _ = _verifier_for(hard)
     axis = np.cross(hard.gravity_image, [1.0, 0.0, 0.0])

@@ -45,7 +45,7 @@ def format_cause_table(result) -> str:
     counts = result.causes
     failed = max(sum(counts.values()), 1)
     lines = ["| Cause | Failed frames | Share of failures | Rule | Example |", "|---|---:|---:|---|---|"]
-    split = getattr(result, "vote_misses", None)
+    split = result.vote_misses
     for cause, n in counts.items():
         ex = result.examples(cause, 1)
         lines.append(f"| {cause} | {n} | {100 * n / failed:.1f} % | {CAUSES.get(cause, 'no ground truth')} | "
