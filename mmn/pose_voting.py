@@ -422,24 +422,46 @@ def _pose(x, Ra, E):
     return E.T @ R @ Ra, E.T @ x[1:4]
 
 
+def _poses(P, Ra, E):
+    """:func:`_pose` of every row of ``P`` (B, 4 or 6) at once: rotations (B, 3, 3), centres (B, 3)
+    (the same bits as row by row: the Jacobian of :func:`_refine` is one batched evaluation)."""
+    B = len(P)
+    cos, sin = np.cos(P[:, 0]), np.sin(P[:, 0])
+    Y = np.zeros((B, 3, 3))
+    Y[:, 0, 0], Y[:, 0, 1], Y[:, 1, 0], Y[:, 1, 1], Y[:, 2, 2] = cos, -sin, sin, cos, 1.0
+    if P.shape[1] > 4:
+        Y = Y @ rotation_from_axis_angle(np.c_[P[:, 4], P[:, 5], np.zeros(B)])
+    return E.T @ Y @ Ra, (E.T @ P[:, 1:4, None])[:, :, 0]
+
+
+def _residuals(P, Ra, E, X, uv, K, tilt_sigma_rad: float):
+    """(B, 2N [+ 2]) reprojection residuals of ``X`` against ``uv`` for each pose row of ``P``
+    (with a tilt, its prior residual: the tilt in sigmas)."""
+    R, c = _poses(P, Ra, E)
+    pc = (X[None] - c[:, None, :]) @ R
+    z = pc[..., 2]
+    z = np.where(np.abs(z) < 1e-9, 1e-9, z)                                        # no 0 / 0
+    pr = pc[..., :2] / z[..., None] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]      # project_pinhole
+    r = (pr - uv).reshape(len(P), -1)
+    return np.concatenate([r, P[:, 4:] / tilt_sigma_rad], 1) if P.shape[1] > 4 else r
+
+
 def _refine(x, Ra, E, X, uv, K, tilt_sigma_rad: float = 0.0, iterations: int = 5):
     """Gauss-Newton on heading and centre, Huber-weighted at 2 px; with ``tilt_sigma_rad`` > 0 also
     on the up direction's tilt (a 6-vector), held near the IMU's by a Gaussian prior of that sigma
-    (the pixel residuals count as 1 px sigma). With 0 the up direction stays fixed (a 4-vector)."""
+    (the pixel residuals count as 1 px sigma). With 0 the up direction stays fixed (a 4-vector).
+    The Jacobian is a forward difference of 1e-6 in each parameter."""
     x = np.asarray(x, np.float64).copy()
     if tilt_sigma_rad > 0 and len(x) == 4:
         x = np.r_[x, 0.0, 0.0]
     n = len(x)
+    steps = np.eye(n) * 1e-6
     for _ in range(iterations):
-        def residual(p):
-            R, c = _pose(p, Ra, E)
-            pr, _ = _project(R, c, X, K)
-            r = (pr - uv).ravel()
-            return np.r_[r, p[4:] / tilt_sigma_rad] if n > 4 else r
-        r0 = residual(x)
-        J = np.stack([(residual(x + d) - r0) / 1e-6 for d in np.eye(n) * 1e-6], 1)
+        r = _residuals(np.concatenate([x[None], x + steps]), Ra, E, X, uv, K, tilt_sigma_rad)
+        r0 = r[0]
+        J = np.ascontiguousarray(((r[1:] - r0) / 1e-6).T)     # C order: the products' rounding
         w = np.repeat(1.0 / np.maximum(1.0, np.abs(r0[:2 * len(X)].reshape(-1, 2)).max(1) / 2.0), 2)
-        w = np.r_[w, np.ones(n - 4)]
+        w = np.concatenate([w, np.ones(n - 4)])
         step = np.linalg.solve(J.T @ (J * w[:, None]) + 1e-6 * np.eye(n), J.T @ (w * r0))
         if not np.all(np.isfinite(step)):
             break

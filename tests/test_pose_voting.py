@@ -192,6 +192,31 @@ def test_vote_context_gravity_from_the_attitude_and_its_noise():
     assert np.sqrt(np.mean(np.square(tilts))) == pytest.approx(2.0 * np.sqrt(2.0), rel=0.1)
 
 
+def test_batched_refinement_residuals_equal_the_pose_by_pose_ones_bit_for_bit():
+    # _refine evaluates its forward-difference Jacobian as one batch; a batch must give the same
+    # bits as _pose and _project one pose at a time, so the vote's answers do not change with it
+    g = np.random.default_rng(5)
+    st = V.synthetic_street(1, 40, 0)
+    E, K = st.ground.E, st.K
+    Ra = V.rotation_to_z(st.gravity_image)
+    X, uv = st.points3d, st.points2d
+    for n, tilt in ((4, 0.0), (6, np.radians(1.0))):
+        P = np.c_[g.uniform(0, 2 * np.pi, 7), g.normal(size=(7, 3)) * 10, g.normal(size=(7, 2)) * 0.02][:, :n]
+        batch = V._residuals(P, Ra, E, X, uv, K, tilt)
+        for i, p in enumerate(P):
+            R, c = V._pose(p, Ra, E)
+            pr, _ = V._project(R, c, X, K)
+            one = (pr - uv).ravel()
+            one = np.r_[one, p[4:] / tilt] if n > 4 else one
+            assert np.array_equal(batch[i], one), (n, i)
+    # and the refinement still converges to the true pose from a perturbed start
+    x_true = np.r_[0.0, st.ground.E @ st.centre]
+    Rt = st.ground.E @ st.R_world_image @ Ra.T      # heading of the true pose about the aligned up axis
+    x_true[0] = np.arctan2(Rt[1, 0], Rt[0, 0])
+    x = V._refine(x_true + [0.02, 0.5, -0.5, 0.2], Ra, E, X, uv, K)
+    assert np.linalg.norm(x[1:] - x_true[1:]) < 0.1 and abs(x[0] - x_true[0]) < 0.01, (x, x_true)
+
+
 def test_tilt_refinement_corrects_a_wrong_up_direction_within_its_stated_accuracy():
     st = V.synthetic_street(3, 60, 240)
     axis = np.cross(st.gravity_image, [1.0, 0.0, 0.0])
