@@ -241,6 +241,14 @@ def test_tilt_refinement_corrects_a_wrong_up_direction_within_its_stated_accurac
     opts = L.get_settings("paper", vote_refine_tilt=True).estimator_options("vote", st.K)
     res = L.estimate_pose(st.points2d, st.points3d, st.K, "vote", prior=prior, **opts)
     assert np.array_equal(res.T_image_world, refined.T_image_world)
+    # the kit's settings correct the tilt and vote for 4 more up directions; switching the
+    # correction off means the up direction as measured (its hypotheses go with it)
+    kit = L.get_settings("kit")
+    assert kit.estimator_options("vote", st.K)["refine_tilt"] and kit.vote_tilt_hypotheses == 4
+    off = L.get_settings("kit", vote_refine_tilt=False).estimator_options("vote", st.K)
+    assert not off["refine_tilt"] and off["tilt_hypotheses"] == 0
+    with pytest.raises(ConfigError):
+        L.get_settings("paper", vote_tilt_hypotheses=4)
 
 
 def test_tilt_hypotheses_vote_for_more_up_directions_and_stay_plausible():

@@ -79,13 +79,17 @@ class LocalizationSettings(Config):
                 or self.sampler not in ("uniform", "prosac"):
             raise ConfigError(f"bad localisation settings {self}: need k >= 1, vote_k None or >= 1, "
                               "sampler uniform/prosac")
+        if self.vote_tilt_hypotheses < 0 or (self.vote_tilt_hypotheses and not self.vote_refine_tilt):
+            raise ConfigError(f"bad localisation settings {self}: vote_tilt_hypotheses >= 0, and "
+                              "more than 0 needs vote_refine_tilt")
 
 
 configs.register("localization", "paper", LocalizationSettings(),
                  "the authors': top-5, every candidate, uniform sampling, 8 px")
-configs.register("localization", "kit", LocalizationSettings(k=5, vote_k=15, sampler="prosac"),
+configs.register("localization", "kit", LocalizationSettings(k=5, vote_k=15, sampler="prosac",
+                                                           vote_refine_tilt=True, vote_tilt_hypotheses=4),
                  "the kit's default, chosen on the validation slice (notebook 06): PROSAC ordering, "
-                 "top-15 for the vote")
+                 "top-15 for the vote, its tilt corrected and voted for on 4 more up directions")
 #: The settings an evaluation uses when none are named.
 DEFAULT_SETTINGS = "kit"
 
@@ -94,10 +98,14 @@ def get_settings(settings: str | LocalizationSettings | Mapping | None = None, *
     """A :class:`LocalizationSettings` from a registered name (``mmn.configs.names("localization")``),
     a dict, or as given; None fields of ``overrides`` are ignored. A ``k`` override without a
     ``vote_k`` one sets every estimator's K (it clears ``vote_k``): ``--k 10`` means top-10 for all.
+    Likewise ``vote_refine_tilt=False`` without a ``vote_tilt_hypotheses`` clears the hypotheses
+    (``--no-vote-refine-tilt`` means the up direction as measured).
 
     Example:
         >>> get_settings("kit", k=10).k_for("vote")
         10
+        >>> get_settings("kit", vote_refine_tilt=False).vote_tilt_hypotheses
+        0
     """
     if settings is None:
         settings = DEFAULT_SETTINGS
@@ -108,4 +116,6 @@ def get_settings(settings: str | LocalizationSettings | Mapping | None = None, *
     overrides = {k: v for k, v in overrides.items() if v is not None}
     if "k" in overrides and "vote_k" not in overrides:
         overrides["vote_k"] = None
+    if overrides.get("vote_refine_tilt") is False and "vote_tilt_hypotheses" not in overrides:
+        overrides["vote_tilt_hypotheses"] = 0
     return settings.replace(**overrides) if overrides else settings
