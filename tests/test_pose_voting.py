@@ -241,11 +241,13 @@ def test_tilt_refinement_corrects_a_wrong_up_direction_within_its_stated_accurac
     opts = L.get_settings("paper", vote_refine_tilt=True).estimator_options("vote", st.K)
     res = L.estimate_pose(st.points2d, st.points3d, st.K, "vote", prior=prior, **opts)
     assert np.array_equal(res.T_image_world, refined.T_image_world)
-    # the kit's settings correct the tilt and vote for 4 more up directions; switching the
-    # correction off means the up direction as measured (its hypotheses go with it)
+    # the kit's settings keep the up direction as measured; with the correction and 4 more up
+    # directions switched on, switching the correction off again takes its hypotheses with it
     kit = L.get_settings("kit")
-    assert kit.estimator_options("vote", st.K)["refine_tilt"] and kit.vote_tilt_hypotheses == 4
-    off = L.get_settings("kit", vote_refine_tilt=False).estimator_options("vote", st.K)
+    assert not kit.estimator_options("vote", st.K)["refine_tilt"] and kit.vote_tilt_hypotheses == 0
+    tilted = L.get_settings("kit", vote_refine_tilt=True, vote_tilt_hypotheses=4)
+    assert tilted.estimator_options("vote", st.K)["tilt_hypotheses"] == 4
+    off = L.get_settings(tilted, vote_refine_tilt=False).estimator_options("vote", st.K)
     assert not off["refine_tilt"] and off["tilt_hypotheses"] == 0
     with pytest.raises(ConfigError):
         L.get_settings("paper", vote_tilt_hypotheses=4)

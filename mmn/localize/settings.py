@@ -86,10 +86,9 @@ class LocalizationSettings(Config):
 
 configs.register("localization", "paper", LocalizationSettings(),
                  "the authors': top-5, every candidate, uniform sampling, 8 px")
-configs.register("localization", "kit", LocalizationSettings(k=5, vote_k=15, sampler="prosac",
-                                                           vote_refine_tilt=True, vote_tilt_hypotheses=4),
+configs.register("localization", "kit", LocalizationSettings(k=5, vote_k=15, sampler="prosac"),
                  "the kit's default, chosen on the validation slice (notebook 06): PROSAC ordering, "
-                 "top-15 for the vote, its tilt corrected and voted for on 4 more up directions")
+                 "top-15 for the vote")
 #: The settings an evaluation uses when none are named.
 DEFAULT_SETTINGS = "kit"
 
@@ -104,7 +103,8 @@ def get_settings(settings: str | LocalizationSettings | Mapping | None = None, *
     Example:
         >>> get_settings("kit", k=10).k_for("vote")
         10
-        >>> get_settings("kit", vote_refine_tilt=False).vote_tilt_hypotheses
+        >>> tilted = get_settings("kit", vote_refine_tilt=True, vote_tilt_hypotheses=4)
+        >>> get_settings(tilted, vote_refine_tilt=False).vote_tilt_hypotheses
         0
     """
     if settings is None:
