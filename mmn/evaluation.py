@@ -525,6 +525,9 @@ def build_parser(prog: str | None = None):
     ap.add_argument("--vote-tilt-hypotheses", type=int, default=None,
                     help="vote, with --vote-refine-tilt: also vote for this many up directions around the "
                          "measured one (default: the settings')")
+    ap.add_argument("--vote-coarse-factor", type=float, default=None,
+                    help="vote: refine each peak from the candidates within this many times the pixel "
+                         "threshold of its pose, halving down to it (default: the settings', else 6; 4 before)")
     add_cross_traversal_arguments(ap, default_on=False)
     ap.add_argument("--traversal", default=None,
                     help="test traversal: default the held-out one; 'all', 'mapping' or a run name")
@@ -546,7 +549,8 @@ def main(argv=None, prog: str | None = None) -> int:
         check_paper_exact_dataset(info)
         protocols, estimators, args.settings, args.k = PAPER_EXACT_PROTOCOLS, ("epnp",), "paper", 5
     settings = get_settings(args.settings, vote_refine_tilt=args.vote_refine_tilt,
-                            vote_tilt_hypotheses=args.vote_tilt_hypotheses)
+                            vote_tilt_hypotheses=args.vote_tilt_hypotheses,
+                            vote_coarse_factor=args.vote_coarse_factor)
     ckpt = resolve_checkpoint(args.checkpoint)
     model, _ = load_checkpoint(ckpt)
     limit_threads()

@@ -335,6 +335,9 @@ class VoteConfig(Config):
     score then adding the Gaussian log prior of its correction. ``tilt_hypotheses`` (with
     ``refine_tilt``): the votes are also cast for that many up directions on a ring
     ``tilt_hypothesis_sigmas`` sigma around the measured one, each with its own ``peaks``.
+    ``coarse_factor``: each hypothesis' refinement first takes the candidates within
+    ``coarse_factor`` x ``reproj_px`` of its peak's pose, then half that, down to ``reproj_px``
+    (a peak is a bin: its heading and centre can be off by more than the finest threshold).
     """
 
     yaw_bins: int = 120
@@ -351,6 +354,7 @@ class VoteConfig(Config):
     refine_tilt: bool = False
     tilt_hypotheses: int = 0
     tilt_hypothesis_sigmas: float = 1.5
+    coarse_factor: float = 6.0
 
     def validate(self):
         if not (self.yaw_bins >= 8 and self.cell_m > 0 and self.peaks >= 1 and self.reproj_px > 0
@@ -360,6 +364,23 @@ class VoteConfig(Config):
                 or not self.tilt_hypothesis_sigmas > 0:
             raise ConfigError(f"bad vote options {self}: tilt_hypotheses >= 0 needs refine_tilt, "
                               "tilt_hypothesis_sigmas > 0")
+        if not (1.0 <= self.coarse_factor <= 64.0):
+            raise ConfigError(f"bad vote options {self}: coarse_factor must be in [1, 64]")
+
+    def thresholds_px(self) -> tuple[float, ...]:
+        """The refinement's inlier thresholds, coarse to fine (``coarse_factor``).
+
+        Example:
+            >>> VoteConfig().thresholds_px()
+            (18.0, 9.0, 4.5, 3.0)
+            >>> VoteConfig(coarse_factor=4).thresholds_px()
+            (12.0, 6.0, 3.0)
+        """
+        out, f = [], float(self.coarse_factor)
+        while f > 1.0:
+            out.append(f * self.reproj_px)
+            f /= 2.0
+        return tuple(out) + (float(self.reproj_px),)
 
 
 @dataclass
@@ -617,13 +638,14 @@ def vote_pose(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, gravity
                           reason="no candidate ray meets the ground plane at camera height inside the map")
     # ---- verify every peak: refine heading and centre on its candidate inliers, then score
     best = None
+    thresholds = cfg.thresholds_px()
     for t_, i_, j_, tx, ty in hypotheses:
         cxy = lo + (np.array([i_, j_]) + 0.5) * cfg.cell_m
         gz = ground.height_at(cxy[None])[0]
         x = np.array([th[t_], *cxy, (gz if np.isfinite(gz) else h_cam - camera_height_m) + camera_height_m])
         if tilt > 0:
             x = np.r_[x, tx, ty]
-        for thr in (4 * cfg.reproj_px, 2 * cfg.reproj_px, cfg.reproj_px):
+        for thr in thresholds:
             R, c = _pose(x, Ra, E)
             pr, z = _project(R, c, p3, K)
             err = np.linalg.norm(pr - p2, axis=1)

@@ -253,6 +253,33 @@ def test_tilt_refinement_corrects_a_wrong_up_direction_within_its_stated_accurac
         L.get_settings("paper", vote_tilt_hypotheses=4)
 
 
+def test_a_coarse_first_threshold_recovers_poses_whose_peak_is_a_wide_bin_away():
+    # 30 deg heading bins: a peak's pose is up to 15 deg off the camera's heading, far outside the
+    # default first threshold (4 x 3 px); starting the refinement at 16 x 3 px finds every camera
+    def found(coarse_factor):
+        ok = 0
+        for seed in range(8):
+            st = V.synthetic_street(seed, 40, 1000)
+            cfg = V.VoteConfig(yaw_bins=12, nms_bins=1, nms_cells=1, coarse_factor=coarse_factor)
+            r = V.vote_pose(st.points2d, st.points3d, st.K, st.gravity_image, st.ground,
+                            st.camera_height_m, config=cfg)
+            ok += r.centre is not None and np.linalg.norm(r.centre - st.centre) < 0.5
+        return ok
+
+    assert V.VoteConfig(coarse_factor=16).thresholds_px() == (48.0, 24.0, 12.0, 6.0, 3.0)
+    assert V.VoteConfig(coarse_factor=1).thresholds_px() == (3.0,)
+    assert found(16.0) == 8 > found(4.0)
+    # the option reaches the vote through the settings and the estimator
+    opts = L.get_settings("kit", vote_coarse_factor=8).estimator_options("vote", np.eye(3))
+    assert opts["coarse_factor"] == 8.0 and "coarse_factor" not in \
+        L.get_settings("kit").estimator_options("vote", np.eye(3))
+    for bad in (0.5, 100.0):
+        with pytest.raises(ConfigError):
+            V.VoteConfig(coarse_factor=bad)
+        with pytest.raises(ConfigError):
+            L.get_settings("kit", vote_coarse_factor=bad)
+
+
 def test_tilt_hypotheses_vote_for_more_up_directions_and_stay_plausible():
     with pytest.raises(ConfigError):
         V.VoteConfig(tilt_hypotheses=4)                      # needs refine_tilt

@@ -50,7 +50,7 @@ ESTIMATORS: dict[str, dict[str, Any]] = {
     # gravity-aware pose voting (mmn.pose_voting): needs the query's up direction and the map's
     # ground; 3 px is the kit's ground-truth rule, so a correct match is an inlier by definition
     "vote": {"reproj_px": 3.0, "min_inliers": 4, "peaks": 50, "yaw_bins": 120, "cell_m": 1.5,
-             "refine_tilt": False, "tilt_hypotheses": 0},
+             "refine_tilt": False, "tilt_hypotheses": 0, "coarse_factor": 6.0},
 }
 #: Estimators that need a :class:`mmn.pose_voting.VotePrior` (gravity, ground, camera height).
 PRIOR_ESTIMATORS = ("vote",)
@@ -175,8 +175,8 @@ def estimator_config(estimator: str, **overrides) -> dict[str, Any]:
 
 def vote_config(conf: Mapping[str, Any]):
     """The :class:`mmn.pose_voting.VoteConfig` of an ``ESTIMATORS["vote"]``-style dict (checked)."""
-    extra = {k: conf[k] for k in ("peaks", "yaw_bins", "cell_m", "refine_tilt", "tilt_hypotheses")
-             if k in conf}
+    extra = {k: conf[k] for k in ("peaks", "yaw_bins", "cell_m", "refine_tilt", "tilt_hypotheses",
+                                  "coarse_factor") if k in conf}
     return VoteConfig(reproj_px=float(conf["reproj_px"]), min_support=int(conf["min_inliers"]),
                       **extra)
 
@@ -189,7 +189,8 @@ def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray,
                   seed: int = 0, prior=None, patch_ids: np.ndarray | None = None,
                   point_ids: np.ndarray | None = None, peaks: int | None = None,
                   yaw_bins: int | None = None, cell_m: float | None = None,
-                  refine_tilt: bool | None = None, tilt_hypotheses: int | None = None) -> PoseResult:
+                  refine_tilt: bool | None = None, tilt_hypotheses: int | None = None,
+                  coarse_factor: float | None = None) -> PoseResult:
     """Camera pose from putative 2D-3D correspondences by PnP inside RANSAC.
 
     ``points2d`` (N, 2) are undistorted pixels, ``points3d`` (N, 3) world (submap) points, ``K`` the
@@ -208,7 +209,8 @@ def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray,
     """
     extra = ({"refine_rounds": refine_rounds} if estimator == "magsac" else
              {"peaks": peaks, "yaw_bins": yaw_bins, "cell_m": cell_m, "refine_tilt": refine_tilt,
-              "tilt_hypotheses": tilt_hypotheses} if estimator == "vote" else {})
+              "tilt_hypotheses": tilt_hypotheses, "coarse_factor": coarse_factor}
+             if estimator == "vote" else {})
     conf = estimator_config(estimator, reproj_px=reproj_px, min_inliers=min_inliers,
                             **({} if estimator == "vote" else
                                {"iterations": iterations, "confidence": confidence, "sampler": sampler}),
