@@ -581,6 +581,63 @@ def _vote_peaks(a, X, ground: GroundModel, camera_height_m: float, h_cam: float,
     return peaks
 
 
+def pose_bin(R_world_image: np.ndarray, centre: np.ndarray, gravity_image: np.ndarray,
+             ground: GroundModel, cfg: VoteConfig) -> tuple[int, int, int]:
+    """The vote's bin (heading bin, x cell, y cell) of a camera pose: image-to-submap rotation
+    ``R_world_image``, ``centre`` in the submap, seen with the measured up direction ``gravity_image``."""
+    M = ground.E @ np.asarray(R_world_image, np.float64) @ rotation_to_z(gravity_image).T
+    heading = math.atan2(M[1, 0], M[0, 0]) % (2 * math.pi)
+    i, j = np.floor(((ground.E @ np.asarray(centre, np.float64))[:2] - ground.extent[0]) / cfg.cell_m)
+    return int(heading / (2 * math.pi / cfg.yaw_bins)) % cfg.yaw_bins, int(i), int(j)
+
+
+def hypothesis_start(t: int, i: int, j: int, ground: GroundModel, camera_height_m: float, h_cam: float,
+                     cfg: VoteConfig, tilt_sigma_rad: float = 0.0, tilt_x: float = 0.0,
+                     tilt_y: float = 0.0) -> np.ndarray:
+    """The pose a peak (heading bin ``t``, cell ``i``, ``j``) starts from: (heading, aligned centre
+    at camera height above the ground there, else ``h_cam``[, the tilt of its up direction])."""
+    cxy = ground.extent[0] + (np.array([i, j]) + 0.5) * cfg.cell_m
+    gz = ground.height_at(cxy[None])[0]
+    x = np.array([(t + 0.5) * (2 * np.pi / cfg.yaw_bins), *cxy,
+                  (gz if np.isfinite(gz) else h_cam - camera_height_m) + camera_height_m])
+    return np.r_[x, tilt_x, tilt_y] if tilt_sigma_rad > 0 else x
+
+
+def verify_hypothesis(x, p2, p3, K, Ra, E, patch, point, verifier: RankVerifier | None,
+                      tilt_sigma_rad: float, cfg: VoteConfig):
+    """One hypothesis of :func:`vote_pose`: refine the pose ``x`` on the candidates within each of
+    ``cfg.thresholds_px()`` in turn, then score it (with ``verifier``, refining once more on its
+    support pairs; without, by unique inliers). Returns (score, support, R, centre, support pairs)."""
+    tilt = tilt_sigma_rad
+    for thr in cfg.thresholds_px():
+        R, c = _pose(x, Ra, E)
+        pr, z = _project(R, c, p3, K)
+        err = np.linalg.norm(pr - p2, axis=1)
+        sel = _unique_matches(err, (err < thr) & (z > 0), patch, point)
+        if len(sel) < 3:
+            break
+        x_new = _refine(x, Ra, E, p3[sel], p2[sel], K, tilt)
+        if tilt > 0 and not _plausible(x_new, x, tilt):
+            break
+        x = x_new
+    R, c = _pose(x, Ra, E)
+    if verifier is None:
+        pr, z = _project(R, c, p3, K)
+        err = np.linalg.norm(pr - p2, axis=1)
+        support = len(_unique_matches(err, (err < cfg.reproj_px) & (z > 0), patch, point))
+        return float(support), support, R, c, None
+    score, sup = verifier.score(R, c, K, cfg.reproj_px, cfg.max_depth_m)
+    score += _tilt_log_prior(x, tilt)
+    if cfg.refine_support and len(sup) >= 3:
+        x2 = _refine(x, Ra, E, verifier.points3d[sup[:, 1]], verifier.keypoints[sup[:, 0]], K, tilt)
+        R2, c2 = _pose(x2, Ra, E)
+        score2, sup2 = verifier.score(R2, c2, K, cfg.reproj_px, cfg.max_depth_m)
+        score2 += _tilt_log_prior(x2, tilt)
+        if score2 > score and (tilt == 0 or _plausible(x2, x, tilt)):
+            R, c, score, sup = R2, c2, score2, sup2
+    return score, len(sup), R, c, sup
+
+
 def vote_pose(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, gravity_image: np.ndarray,
               ground: GroundModel, camera_height_m: float, *, patch_ids: np.ndarray | None = None,
               point_ids: np.ndarray | None = None, verifier: RankVerifier | None = None,
@@ -617,9 +674,6 @@ def vote_pose(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, gravity
     b = np.c_[(p2 - [K[0, 2], K[1, 2]]) / [K[0, 0], K[1, 1]], np.ones(n)]
     b /= np.linalg.norm(b, axis=1, keepdims=True)
     X = p3 @ E.T
-    T = cfg.yaw_bins
-    th = (np.arange(T) + 0.5) * (2 * np.pi / T)
-    lo = ground.extent[0]
     h_all = ground.height[np.isfinite(ground.height)]
     h_cam = float(np.median(h_all)) + camera_height_m if len(h_all) else camera_height_m
     # the measured up direction and, with tilt hypotheses, the same tilted by a few sigma
@@ -638,42 +692,9 @@ def vote_pose(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, gravity
                           reason="no candidate ray meets the ground plane at camera height inside the map")
     # ---- verify every peak: refine heading and centre on its candidate inliers, then score
     best = None
-    thresholds = cfg.thresholds_px()
     for t_, i_, j_, tx, ty in hypotheses:
-        cxy = lo + (np.array([i_, j_]) + 0.5) * cfg.cell_m
-        gz = ground.height_at(cxy[None])[0]
-        x = np.array([th[t_], *cxy, (gz if np.isfinite(gz) else h_cam - camera_height_m) + camera_height_m])
-        if tilt > 0:
-            x = np.r_[x, tx, ty]
-        for thr in thresholds:
-            R, c = _pose(x, Ra, E)
-            pr, z = _project(R, c, p3, K)
-            err = np.linalg.norm(pr - p2, axis=1)
-            sel = _unique_matches(err, (err < thr) & (z > 0), patch, point)
-            if len(sel) < 3:
-                break
-            x_new = _refine(x, Ra, E, p3[sel], p2[sel], K, tilt)
-            if tilt > 0 and not _plausible(x_new, x, tilt):
-                break
-            x = x_new
-        R, c = _pose(x, Ra, E)
-        if verifier is not None:
-            score, sup = verifier.score(R, c, K, cfg.reproj_px, cfg.max_depth_m)
-            score += _tilt_log_prior(x, tilt)
-            if cfg.refine_support and len(sup) >= 3:
-                x2 = _refine(x, Ra, E, verifier.points3d[sup[:, 1]], verifier.keypoints[sup[:, 0]], K, tilt)
-                R2, c2 = _pose(x2, Ra, E)
-                score2, sup2 = verifier.score(R2, c2, K, cfg.reproj_px, cfg.max_depth_m)
-                score2 += _tilt_log_prior(x2, tilt)
-                if score2 > score and (tilt == 0 or _plausible(x2, x, tilt)):
-                    x, R, c, score, sup = x2, R2, c2, score2, sup2
-            support = len(sup)
-        else:
-            sup = None
-            pr, z = _project(R, c, p3, K)
-            err = np.linalg.norm(pr - p2, axis=1)
-            support = len(_unique_matches(err, (err < cfg.reproj_px) & (z > 0), patch, point))
-            score = float(support)
+        x = hypothesis_start(t_, i_, j_, ground, camera_height_m, h_cam, cfg, tilt, tx, ty)
+        score, support, R, c, sup = verify_hypothesis(x, p2, p3, K, Ra, E, patch, point, verifier, tilt, cfg)
         if best is None or score > best[0]:
             best = (score, support, R, c, sup)
     if best is None:

@@ -280,6 +280,27 @@ def test_a_coarse_first_threshold_recovers_poses_whose_peak_is_a_wide_bin_away()
             L.get_settings("kit", vote_coarse_factor=bad)
 
 
+def test_a_hypothesis_seeded_at_the_true_cameras_bin_recovers_it():
+    # what benchmarks/study_search_misses.py asks of every search miss: the true camera's bin,
+    # refined and scored as vote_pose does it, lands on the camera and scores at least the vote's
+    st = V.synthetic_street(3, 40, 1000)
+    cfg = V.VoteConfig()
+    t, i, j = V.pose_bin(st.R_world_image, st.centre, st.gravity_image, st.ground, cfg)
+    heights = st.ground.height[np.isfinite(st.ground.height)]
+    h_cam = float(np.median(heights)) + st.camera_height_m
+    x0 = V.hypothesis_start(t, i, j, st.ground, st.camera_height_m, h_cam, cfg)
+    R0, c0 = V._pose(x0, V.rotation_to_z(st.gravity_image), st.ground.E)
+    assert np.linalg.norm(c0[:2] - st.centre[:2]) < 1.5 * cfg.cell_m   # the bin holds the camera
+    ids = np.arange(len(st.points2d))
+    score, support, R, c, sup = V.verify_hypothesis(
+        x0, st.points2d, st.points3d, st.K, V.rotation_to_z(st.gravity_image), st.ground.E, ids, ids,
+        None, 0.0, cfg)
+    assert np.linalg.norm(c - st.centre) < 0.3 and support >= 30 and sup is None
+    voted = V.vote_pose(st.points2d, st.points3d, st.K, st.gravity_image, st.ground,
+                        st.camera_height_m, config=cfg)
+    assert score <= voted.score and np.linalg.norm(voted.centre - st.centre) < 0.3
+
+
 def test_tilt_hypotheses_vote_for_more_up_directions_and_stay_plausible():
     with pytest.raises(ConfigError):
         V.VoteConfig(tilt_hypotheses=4)                      # needs refine_tilt
