@@ -494,6 +494,15 @@ def build_parser(prog: str | None = None):
     ap.add_argument("--k", type=int, default=None,
                     help="top-K candidates per patch for every estimator (default: the settings' k, "
                          "and their vote_k for vote)")
+    ap.add_argument("--ratio", type=float, default=None,
+                    help="Lowe's ratio test on each patch's first two candidate distances (default: the "
+                         "settings', off in kit and paper)")
+    ap.add_argument("--mutual-k", type=int, default=None,
+                    help="keep a candidate only when the patch is among its volume's N nearest patches "
+                         "(1: mutual nearest neighbours; default: the settings', off)")
+    ap.add_argument("--sampler", default=None, choices=("uniform", "prosac"),
+                    help="magsac's sampling: prosac (best descriptor distance first; the kit's) or "
+                         "uniform (the paper's)")
     ap.add_argument("--estimator", default="magsac",
                     help="comma-separated: magsac, epnp, vote (gravity-aware pose voting; default magsac)")
     ap.add_argument("--likelihood", default=None,
@@ -528,6 +537,8 @@ def build_parser(prog: str | None = None):
     ap.add_argument("--vote-coarse-factor", type=float, default=None,
                     help="vote: refine each peak from the candidates within this many times the pixel "
                          "threshold of its pose, halving down to it (default: the settings', else 6; 4 before)")
+    ap.add_argument("--vote-peaks", type=int, default=None,
+                    help="vote: how many peaks of the vote are verified (default: the settings', else 50)")
     add_cross_traversal_arguments(ap, default_on=False)
     ap.add_argument("--traversal", default=None,
                     help="test traversal: default the held-out one; 'all', 'mapping' or a run name")
@@ -535,6 +546,21 @@ def build_parser(prog: str | None = None):
     ap.add_argument("--out", default=None, help="output folder (default runs/evaluate-<dataset name>)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bars")
     return ap
+
+
+def settings_from_args(args) -> LocalizationSettings:
+    """The :class:`mmn.localize.LocalizationSettings` of ``evaluate``'s parsed arguments: the named
+    preset (``--localization-preset``, default kit) with every option given on the command line.
+
+    Example:
+        >>> s = settings_from_args(build_parser().parse_args(["--vote-peaks", "100", "--sampler", "uniform"]))
+        >>> s.k, s.vote_k, s.sampler, s.vote_peaks
+        (5, 15, 'uniform', 100)
+    """
+    return get_settings(args.settings, vote_refine_tilt=args.vote_refine_tilt,
+                        vote_tilt_hypotheses=args.vote_tilt_hypotheses,
+                        vote_coarse_factor=args.vote_coarse_factor, vote_peaks=args.vote_peaks,
+                        ratio=args.ratio, mutual_k=args.mutual_k, sampler=args.sampler)
 
 
 def main(argv=None, prog: str | None = None) -> int:
@@ -548,9 +574,7 @@ def main(argv=None, prog: str | None = None) -> int:
     if args.paper_exact:
         check_paper_exact_dataset(info)
         protocols, estimators, args.settings, args.k = PAPER_EXACT_PROTOCOLS, ("epnp",), "paper", 5
-    settings = get_settings(args.settings, vote_refine_tilt=args.vote_refine_tilt,
-                            vote_tilt_hypotheses=args.vote_tilt_hypotheses,
-                            vote_coarse_factor=args.vote_coarse_factor)
+    settings = settings_from_args(args)
     ckpt = resolve_checkpoint(args.checkpoint)
     model, _ = load_checkpoint(ckpt)
     limit_threads()

@@ -490,3 +490,20 @@ def test_cross_estimators_argument():
     assert config(["--no-cross-traversal"], ("vote",)) is None
     assert config(["--cross-traversal"], ("vote", "magsac"), E.build_parser).estimators is None
     assert config([], ("vote",), E.build_parser) is None
+
+
+def test_evaluate_options_become_the_localisation_settings():
+    """Every localisation option of ``evaluate`` reaches its LocalizationSettings; bad ones are refused."""
+    def settings(*argv):
+        return E.settings_from_args(E.build_parser().parse_args(list(argv)))
+    assert settings() == L.get_settings("kit")
+    s = settings("--vote-peaks", "100", "--ratio", "0.8", "--mutual-k", "1", "--sampler", "uniform",
+                 "--vote-coarse-factor", "4")
+    assert (s.vote_peaks, s.ratio, s.mutual_k, s.sampler, s.vote_coarse_factor, s.vote_k) == \
+        (100, 0.8, 1, "uniform", 4.0, 15)
+    assert s.estimator_options("vote", np.eye(3))["peaks"] == 100
+    assert s.estimator_options("magsac", np.eye(3))["sampler"] == "uniform"
+    assert settings("--localization-preset", "paper").sampler == "uniform"
+    for bad in (("--ratio", "1.5"), ("--mutual-k", "0"), ("--vote-peaks", "0")):
+        with pytest.raises(ConfigError):
+            settings(*bad)

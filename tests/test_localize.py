@@ -473,7 +473,8 @@ def test_settings_and_scaled_threshold():
     assert L.get_settings({"k": 2}).k == 2
     assert L.get_settings(None) == configs.get("localization", L.DEFAULT_SETTINGS)
     assert "sampler" not in s.estimator_options("epnp", K) and s.estimator_options("magsac", K)["sampler"]
-    for bad in ("nope", {"k": 0}, {"sampler": "lo"}, {"vote_k": 0}):
+    for bad in ("nope", {"k": 0}, {"sampler": "lo"}, {"vote_k": 0}, {"ratio": 0.0}, {"ratio": 1.2},
+                {"mutual_k": 0}, {"vote_peaks": 0}):
         with pytest.raises((ConfigError, TypeError)):
             L.get_settings(bad)
 

@@ -280,6 +280,53 @@ def test_a_coarse_first_threshold_recovers_poses_whose_peak_is_a_wide_bin_away()
             L.get_settings("kit", vote_coarse_factor=bad)
 
 
+def _with_decoys(st, decoys=6, per_decoy=120, noise_px=12.0, seed=0):
+    """``st``'s candidates plus ``decoys`` clusters of map points seen from other poses on the road
+    (turned 17-57 deg, up to 12 m away) with ``noise_px`` of pixel noise: each cluster votes for one
+    bin, more strongly than the true camera's matches, yet no pose fits it to 3 px."""
+    g = np.random.default_rng(seed)
+    E, K = st.ground.E, st.K
+    h, w = st.image_size
+    P2, P3 = [st.points2d], [st.points3d]
+    for _ in range(decoys):
+        R = E.T @ V.yaw_rotation(g.uniform(0.3, 1.0) * g.choice([-1, 1])) @ E @ st.R_world_image
+        c_aligned = E @ st.centre + np.r_[g.uniform(-12, 12), g.uniform(-2, 2), 0.0]
+        c_aligned[2] = st.ground.height_at(c_aligned[None, :2])[0] + st.camera_height_m
+        pc = (st.map_points - E.T @ c_aligned) @ R
+        z = pc[:, 2]
+        uv = pc[:, :2] / np.where(z > 0, z, 1.0)[:, None] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+        vis = np.flatnonzero((z > 1) & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] < w) & (uv[:, 1] < h))
+        pick = g.choice(vis, size=min(per_decoy, len(vis)), replace=False)
+        P2.append(uv[pick] + g.normal(scale=noise_px, size=(len(pick), 2)))
+        P3.append(st.map_points[pick])
+    return np.concatenate(P2), np.concatenate(P3)
+
+
+def test_more_verified_peaks_find_a_camera_that_decoy_peaks_outvote():
+    # the strongest bins belong to decoys that fit no pose: verifying only the first few peaks
+    # misses every camera, verifying more finds them
+    def found(peaks):
+        ok = 0
+        for seed in range(8):
+            st = V.synthetic_street(seed, 30, 300)
+            p2, p3 = _with_decoys(st, seed=seed)
+            r = V.vote_pose(p2, p3, st.K, st.gravity_image, st.ground, st.camera_height_m,
+                            config=V.VoteConfig(peaks=peaks))
+            ok += r.centre is not None and np.linalg.norm(r.centre - st.centre) < 0.5
+            assert r.hypotheses <= peaks
+        return ok
+
+    assert found(3) <= 1 and found(200) == 8
+    # the option reaches the vote through the settings and the estimator
+    opts = L.get_settings("kit", vote_peaks=200).estimator_options("vote", np.eye(3))
+    assert opts["peaks"] == 200
+    assert L.estimator_config("vote", peaks=200)["peaks"] == 200
+    with pytest.raises(ConfigError):
+        L.get_settings("kit", vote_peaks=0)
+    with pytest.raises(ConfigError):
+        V.VoteConfig(peaks=0)
+
+
 def test_a_hypothesis_seeded_at_the_true_cameras_bin_recovers_it():
     # what benchmarks/study_search_misses.py asks of every search miss: the true camera's bin,
     # refined and scored as vote_pose does it, lands on the camera and scores at least the vote's

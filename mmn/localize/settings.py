@@ -28,7 +28,8 @@ class LocalizationSettings(Config):
     stated accuracy (off: the up direction as measured); ``vote_tilt_hypotheses`` (with it): the
     votes are also cast for that many up directions around the measured one (0: only it).
     ``vote_coarse_factor``: the vote's refinement starts from the candidates within that many times
-    its pixel threshold of a peak's pose (None: the estimator's, 6).
+    its pixel threshold of a peak's pose (None: the estimator's, 6). ``vote_peaks``: how many of the
+    vote's peaks are verified (None: the estimator's, 50).
     ``sampler``: ``"prosac"`` tries the candidates with the smallest descriptor distance first
     (MAGSAC only; EPnP samples uniformly).
     ``ratio``: Lowe's ratio test on the patch's first two candidate distances (None: off).
@@ -50,6 +51,7 @@ class LocalizationSettings(Config):
     vote_refine_tilt: bool = False
     vote_tilt_hypotheses: int = 0
     vote_coarse_factor: float | None = None
+    vote_peaks: int | None = None
 
     def k_for(self, estimator: str) -> int:
         """The candidates per patch that ``estimator`` takes (``vote_k`` for the prior estimators)."""
@@ -73,7 +75,8 @@ class LocalizationSettings(Config):
             opts = {"reproj_px": None if self.reproj_px is None else opts["reproj_px"],
                     "min_inliers": self.min_inliers, "refine_tilt": bool(self.vote_refine_tilt),
                     "tilt_hypotheses": int(self.vote_tilt_hypotheses),
-                    "coarse_factor": None if self.vote_coarse_factor is None else float(self.vote_coarse_factor)}
+                    "coarse_factor": None if self.vote_coarse_factor is None else float(self.vote_coarse_factor),
+                    "peaks": None if self.vote_peaks is None else int(self.vote_peaks)}
         if estimator == "magsac":
             opts["sampler"] = self.sampler
         return {k: v for k, v in opts.items() if v is not None}
@@ -85,6 +88,12 @@ class LocalizationSettings(Config):
                               "sampler uniform/prosac")
         if self.vote_coarse_factor is not None and not (1.0 <= self.vote_coarse_factor <= 64.0):
             raise ConfigError(f"bad localisation settings {self}: vote_coarse_factor in [1, 64] or None")
+        if (self.ratio is not None and not 0.0 < self.ratio <= 1.0) \
+                or (self.mutual_k is not None and self.mutual_k < 1):
+            raise ConfigError(f"bad localisation settings {self}: ratio in (0, 1] or None, "
+                              "mutual_k >= 1 or None")
+        if self.vote_peaks is not None and self.vote_peaks < 1:
+            raise ConfigError(f"bad localisation settings {self}: vote_peaks >= 1 or None")
         if self.vote_tilt_hypotheses < 0 or (self.vote_tilt_hypotheses and not self.vote_refine_tilt):
             raise ConfigError(f"bad localisation settings {self}: vote_tilt_hypotheses >= 0, and "
                               "more than 0 needs vote_refine_tilt")
