@@ -37,6 +37,18 @@ def parameter_hash(model: torch.nn.Module) -> str:
     return h.hexdigest()
 
 
+def file_sha256(path: str | os.PathLike) -> str:
+    """sha256 of a checkpoint file's bytes (which file a run started from)."""
+    path = Path(path)
+    if not path.exists():
+        raise MissingFileError("checkpoint not found", path)
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
 def save_checkpoint(path: str | os.PathLike, payload: dict) -> Path:
     """Write a checkpoint atomically (temporary name, then rename)."""
     path = Path(path)

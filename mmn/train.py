@@ -64,8 +64,8 @@ from . import __version__, configs, network
 from .dataset import DatasetInfo, RetrievalSet, select_units, TripletDataset
 from .errors import ConfigError, MissingFileError, MMNWarning
 from .configs import Config
-from .checkpoint import (CHECKPOINT_FORMAT, export_checkpoint, held_out_metrics, load_model_state,
-                         parameter_hash, read_checkpoint, save_checkpoint)
+from .checkpoint import (CHECKPOINT_FORMAT, export_checkpoint, file_sha256, held_out_metrics,
+                         load_model_state, parameter_hash, read_checkpoint, save_checkpoint)
 from .network import MatchNet, ModelConfig
 from .precision import autocast, PRECISIONS, resolve_precision
 from .retrieval import chance_recall_at_k, rank_of_true, recall_at_k, top_k
@@ -116,6 +116,7 @@ class TrainConfig(Config):
     all_negatives: bool = False           # every in-batch volume of another keypoint (beyond the paper)
     exclude_false_negatives: bool = False  # passed to the dataset's negative sampler
     vgg_weights: str | None = None        # a torchvision-format VGG16 state dict
+    init: str | None = None               # a kit checkpoint whose weights a fresh run starts from
     augment: bool = True                  # z-rotation + jitter of the volumes (authors' code)
     num_workers: int = 0
     val_every: int = 1                    # validate every N epochs (0 = never); the last epoch always
@@ -151,6 +152,8 @@ class TrainConfig(Config):
             raise ConfigError(f"train_traversals must be >= 1, got {cfg.train_traversals}")
         if cfg.hard_negatives and cfg.all_negatives:
             raise ConfigError("choose --hard-negatives or --all-negatives, not both")
+        if cfg.init and cfg.vgg_weights:
+            raise ConfigError("choose --init or --vgg-weights, not both (each sets the starting weights)")
         return cfg
 
     def model_config(self) -> ModelConfig:
@@ -380,8 +383,10 @@ def draw_loss_curve(steps: dict[str, list], epochs: list[dict], fig=None):
             smooth = np.convolve(y, np.ones(w) / w, mode="valid")
             ax_loss.plot(x[w - 1:], smooth, lw=1.5, label=f"running mean ({w} steps)")
         ax_loss.axhline(math.log(2), color="grey", ls=":", lw=1, label="ln 2 (d_pos = d_neg)")
+        ax_loss.legend(fontsize=8)
+    else:
+        ax_loss.text(0.5, 0.5, "no step yet", ha="center", va="center", transform=ax_loss.transAxes)
     ax_loss.set(xlabel="step", ylabel="soft-margin triplet loss", title="training loss")
-    ax_loss.legend(fontsize=8)
     val = [e for e in epochs if e.get("val")]
     if val:
         ep = [e["epoch"] + 1 for e in val]
@@ -675,10 +680,14 @@ def read_resume_checkpoint(cfg: TrainConfig, run_dir: Path) -> dict | None:
 
 def build_model(cfg: TrainConfig, model_config: ModelConfig, fresh: bool, ddp: Dist):
     """(model, model config, Adam optimiser): the same initialisation on every rank, optionally
-    ImageNet VGG16 convolutions (a fresh run only)."""
+    ImageNet VGG16 convolutions or a kit checkpoint's weights (``cfg.init``; a fresh run only: a
+    resume takes its own)."""
     torch.manual_seed(derive_seed(cfg.seed, "init"))
     model = MatchNet(model_config)
-    if cfg.vgg_weights and fresh:
+    if cfg.init and fresh:
+        load_model_state(model, cfg.init)        # a CheckpointError names the file if it does not fit
+        model_config = model.config
+    elif cfg.vgg_weights and fresh:
         network.load_vgg16_weights(model, cfg.vgg_weights)
         model_config = model.config
     elif fresh and not model_config.batch_norm and model_config.image_weights is None and ddp.is_main:
@@ -767,10 +776,14 @@ def open_run_folder(state: RunState, fresh: bool) -> None:
     if fresh:   # nothing of an overwritten run may survive
         for name in ("last.pt", "best.pt", "metrics.json", "replicas.json", "loss_curve.png"):
             (state.run_dir / name).unlink(missing_ok=True)
-    write_json_atomic(state.run_dir / "config.json",
-                      {"train": dataclasses.asdict(state.cfg), "model": state.model_config.to_dict(),
-                       "command": state.commands[0], "commands": state.commands,
-                       "world_size": state.ddp.world_size, "versions": _versions()})
+    record = {"train": dataclasses.asdict(state.cfg), "model": state.model_config.to_dict(),
+              "command": state.commands[0], "commands": state.commands,
+              "world_size": state.ddp.world_size, "versions": _versions()}
+    if state.cfg.init:      # which weights the run started from (a resume keeps the first record)
+        old = state.run_dir / "config.json"
+        record["init_sha256"] = (file_sha256(state.cfg.init) if fresh or not old.exists()
+                                 else json.loads(old.read_text()).get("init_sha256"))
+    write_json_atomic(state.run_dir / "config.json", record)
     # the log restarts from the checkpoint's history, so it never holds steps that were undone
     write_text_atomic(log_path, "".join(json.dumps(r) + "\n" for r in _log_records(state.steps, state.epochs_log)))
     state.log_file = open(log_path, "a")
@@ -991,6 +1004,9 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--exclude-false-negatives", action="store_true",
                    help="ask the dataset not to draw negatives that may show the same place")
     p.add_argument("--vgg-weights", default=None, help="torchvision-format VGG16 state dict (ImageNet conv1-4)")
+    p.add_argument("--init", default=None, metavar="CHECKPOINT",
+                   help="start a fresh run from a kit checkpoint's weights (fine-tuning; the model preset "
+                        "must give the same architecture); a fresh optimiser, the run's own seed")
     p.add_argument("--no-augment", dest="augment", action="store_false", help="no volume rotation/jitter")
     p.add_argument("--num-workers", type=int, default=0, help="DataLoader worker processes")
     p.add_argument("--val-every", type=int, default=1, help="validate every N epochs (0 = never)")

@@ -327,6 +327,36 @@ def test_vgg_weights_are_used_and_recorded(tmp_path):
     assert res.config.lr == T.PAPER_LEARNING_RATE
 
 
+def test_init_fine_tunes_from_a_checkpoint_and_is_recorded(base_run, tmp_path):
+    src = base_run.run_dir / "best.pt"
+    shipped = C.export_checkpoint(src, tmp_path / "shipped.pt")            # fp16, as shipped
+    start, _ = C.load_checkpoint(shipped)
+    # no step: the run holds exactly the checkpoint's weights (fp16 widened to fp32)
+    res = _run(tmp_path / "zero", init=str(shipped), max_steps=0, val_set=False)
+    for k, v in start.state_dict().items():
+        assert torch.equal(v.float(), res.model.state_dict()[k].float()), k
+    # one step from there moves them, and the run says where it began
+    res = _run(tmp_path / "ft", init=str(shipped), max_steps=1, val_set=False, lr=1e-4)
+    moved = max(float((res.model.state_dict()[k].float() - v.float()).abs().max())
+                for k, v in start.state_dict().items() if v.is_floating_point())
+    assert 0 < moved
+    record = json.loads((tmp_path / "ft" / "config.json").read_text())
+    assert record["train"]["init"] == str(shipped) and record["init_sha256"] == C.file_sha256(shipped)
+    assert "--init" in record["command"]
+    # a resume keeps the record and does not reload the weights (bitwise, as any resume)
+    again = _run(tmp_path / "ft", init=str(shipped), max_steps=2, val_set=False, lr=1e-4, resume=True)
+    straight = _run(tmp_path / "ft2", init=str(shipped), max_steps=2, val_set=False, lr=1e-4)
+    assert C.parameter_hash(again.model) == C.parameter_hash(straight.model)
+    assert json.loads((tmp_path / "ft" / "config.json").read_text())["init_sha256"] == record["init_sha256"]
+    # what does not fit is refused, naming the file
+    with pytest.raises(CheckpointError, match="shipped.pt"):
+        _run(tmp_path / "wrong", init=str(shipped), max_steps=0, val_set=False, preset="cpu")
+    with pytest.raises(ConfigError):
+        _config(tmp_path / "both", init=str(shipped), vgg_weights="vgg.pth").resolved()
+    with pytest.raises(MissingFileError):
+        _run(tmp_path / "none", init=str(tmp_path / "none.pt"), max_steps=0, val_set=False)
+
+
 # ---------------------------------------------------------------------------------- learning signal
 def test_tiny_preset_learns_on_the_synthetic_set(tmp_path):
     """A learning signal, not a timing: recall@5 well above chance after a bounded number of steps."""
