@@ -100,10 +100,11 @@ def load_model_state(model: MatchNet, ckpt: dict | str | os.PathLike) -> MatchNe
     return model
 
 
-#: The checkpoint shipped with the kit (trained by ``python -m mmn train`` on the large world and
-#: measured on the small world's held-out traversal; the command, seed and metrics are recorded
-#: inside it and in ``data/checkpoints/README.md``).
-SHIPPED_CHECKPOINT = Path(__file__).resolve().parent.parent / "data" / "checkpoints" / "matchnet_large.pt"
+#: The checkpoint shipped with the kit (trained by ``python -m mmn train`` on the large world, then
+#: fine-tuned with ``--init`` on the small world's training split, and measured on the small world's
+#: held-out traversal; the commands, seeds and metrics are recorded inside it and in
+#: ``data/checkpoints/README.md``). ``matchnet_large.pt`` beside it is its starting point.
+SHIPPED_CHECKPOINT = Path(__file__).resolve().parent.parent / "data" / "checkpoints" / "matchnet_large_ft_small.pt"
 
 
 def default_checkpoint() -> Path | None:
