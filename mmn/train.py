@@ -370,6 +370,8 @@ def draw_loss_curve(steps: dict[str, list], epochs: list[dict], fig=None):
     Draws into ``fig`` (a new pyplot figure when None) and returns it; :func:`plot_loss_curve` writes
     the same figure to a PNG without touching pyplot's state (safe inside a notebook).
     """
+    from matplotlib.ticker import MaxNLocator
+
     if fig is None:
         import matplotlib.pyplot as plt
 
@@ -395,6 +397,7 @@ def draw_loss_curve(steps: dict[str, list], epochs: list[dict], fig=None):
             ax_rec.plot(ep, [e["val"][f"chance@{k}"] for e in val], style[0] + ":", color="grey",
                         label=f"chance@{k}")
         ax_rec.set_ylim(0, 1)
+        ax_rec.xaxis.set_major_locator(MaxNLocator(integer=True))   # epochs are whole: no 1.2, 1.4
         ax_rec.legend(fontsize=8)
     else:
         ax_rec.text(0.5, 0.5, "no validation yet", ha="center", va="center", transform=ax_rec.transAxes)

@@ -577,6 +577,21 @@ def test_loss_curve_png_leaves_pyplot_alone(base_run, tmp_path):
     plt.close(fig)
 
 
+def test_loss_curve_labels_whole_epochs_only():
+    """Two validated epochs: the recall panel's epoch ticks are whole numbers, not 1.2, 1.4, ..."""
+    import matplotlib.pyplot as plt
+
+    val = {"recall@1": 0.4, "recall@5": 0.9, "chance@1": 0.03, "chance@5": 0.15}
+    steps = {"step": list(range(1, 201)), "loss": [0.1] * 200}
+    fig = T.draw_loss_curve(steps, [{"epoch": 0, "val": val}, {"epoch": 1, "val": val}])
+    fig.canvas.draw()
+    ticks = fig.axes[1].get_xticks()
+    lo, hi = fig.axes[1].get_xlim()
+    shown = [x for x in ticks if lo <= x <= hi]
+    assert shown and all(float(x).is_integer() for x in shown)
+    plt.close(fig)
+
+
 def test_checkpoints_refuse_pickled_objects(base_run, tmp_path):
     """weights_only=True: a checkpoint smuggling an arbitrary object is refused, not unpickled."""
     ckpt = torch.load(base_run.run_dir / "last.pt", weights_only=True)
