@@ -10,7 +10,9 @@ on the validation slice only: the test submaps of the dataset's mapping traversa
 (:func:`mmn.retrieval.recall_curve`, the measure the shipped checkpoint was chosen by). The held-out
 traversal is never read. Checkpoints along one run are copies of its ``last.pt`` at those steps;
 ``--max-steps N`` of the run's own command gives the same weights, since resume is bitwise.
-It prints one row per checkpoint, writes them as JSON and draws recall@1/@5 against the step.
+It prints one row per checkpoint, writes them as JSON and draws recall@1/@5 against the step;
+``--compare OTHER.json`` draws an earlier study's run beside it (for instance fine-tuning on the home
+city alone against the home city and other worlds, ``python -m mmn train --extra-dataset``).
 """
 
 from __future__ import annotations
@@ -30,34 +32,42 @@ from mmn.utils import write_json_atomic
 def measure(checkpoint, dataset, frame_stride: int) -> dict:
     """Validation-slice recall of one checkpoint (the mapping traversals' test submaps)."""
     model, ckpt = load_checkpoint(checkpoint)
+    train_config = ckpt.get("train_config") or {}
     rc = recall_curve(embed_test_data(model, dataset, traversal="mapping", frame_stride=frame_stride,
                                       show_progress=False, patches="paired"))
     at = dict(zip(rc["ks"], rc["recall"]))
     chance = dict(zip(rc["ks"], rc["chance"]))
     return {"checkpoint": str(checkpoint), "sha256": file_sha256(checkpoint),
-            "init": (ckpt.get("train_config") or {}).get("init"), "step": int(ckpt.get("step") or 0),
+            "init": train_config.get("init"), "step": int(ckpt.get("step") or 0),
+            "train_data": [train_config.get("data")] + list(train_config.get("extra_data") or []),
             "recall@1": at[1], "recall@5": at[5], "recall@10": at[10], "chance@1": chance[1],
             "chance@5": chance[5], "median_rank": rc["median_rank"], "pairs": rc["pairs"],
             "frames": rc["frames"], "mean_volumes": rc["mean_volumes"]}
 
 
-def draw(rows: list[dict], baseline: dict, path: Path) -> None:
+def draw(rows: list[dict], baseline: dict, path: Path, label: str = "fine-tuned",
+         compare: tuple[list[dict], str] | None = None) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.5, 4.2))
-    steps = [0] + [r["step"] for r in rows]
+    fig, ax = plt.subplots(figsize=(7.0, 4.4))
+    runs = [(rows, label, "o-")] + ([(compare[0], compare[1], "s:")] if compare else [])
     for k, colour in ((1, "tab:blue"), (5, "tab:orange"), (10, "tab:green")):
-        ax.plot(steps, [baseline[f"recall@{k}"]] + [r[f"recall@{k}"] for r in rows], "o-", color=colour,
-                label=f"recall@{k}")
+        for run_rows, _, style in runs:
+            ax.plot([0] + [r["step"] for r in run_rows],
+                    [baseline[f"recall@{k}"]] + [r[f"recall@{k}"] for r in run_rows], style, color=colour,
+                    label=f"recall@{k}" if style == "o-" else None)
         ax.axhline(baseline[f"recall@{k}"], color=colour, ls="--", lw=0.8)
     ax.plot([], [], "k--", lw=0.8, label="the checkpoint it started from")
+    if compare:
+        for _, run_label, style in runs:
+            ax.plot([], [], style, color="0.3", label=run_label)
     ax.set(xlabel="fine-tuning steps (0: the starting checkpoint)", ylabel="recall on the validation slice",
-           ylim=(0, 1.25 * max(r["recall@10"] for r in rows + [baseline])),
+           ylim=(0, 1.35 * max(r["recall@10"] for r in rows + [baseline])),
            title=f"validation slice: {baseline['frames']} images, {baseline['pairs']:,} pairs, "
                  f"~{baseline['mean_volumes']:.0f} volumes per submap")
-    ax.legend(fontsize=8, ncol=4, loc="upper center")
+    ax.legend(fontsize=8, ncol=3, loc="upper center")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -73,6 +83,10 @@ def main(argv=None) -> int:
     ap.add_argument("--frame-stride", type=int, default=3)
     ap.add_argument("--json", default=None)
     ap.add_argument("--figure", default=None)
+    ap.add_argument("--label", default="fine-tuned", help="this run's name in the figure")
+    ap.add_argument("--compare", metavar="JSON", default=None,
+                    help="an earlier study's JSON whose run is drawn beside this one (same baseline)")
+    ap.add_argument("--compare-label", default="earlier run", help="its name in the figure")
     a = ap.parse_args(argv)
     if a.table_only and not a.json:
         ap.error("--table-only reads --json")
@@ -96,7 +110,10 @@ def main(argv=None) -> int:
         write_json_atomic(a.json, {"baseline": baseline, "checkpoints": rows, "frame_stride": a.frame_stride,
                                    "dataset": str(a.dataset), "traversal": "mapping"})
     if a.figure:
-        draw(rows, baseline, Path(a.figure))
+        compare = None
+        if a.compare:
+            compare = (json.loads(Path(a.compare).read_text())["checkpoints"], a.compare_label)
+        draw(rows, baseline, Path(a.figure), label=a.label, compare=compare)
     if not np.isfinite(baseline["recall@5"]):
         print("no ground-truth pairs on the validation slice", file=sys.stderr)
         return 1

@@ -22,9 +22,10 @@ from .sources import RobotCarRuns, open_source
 MAX_THREADS = 2
 
 
-def resolve_world(path=None, preset: str | None = None, seed: int = 0):
+def resolve_world(path=None, preset: str | None = None, seed: int = 0, show_progress: bool | None = None):
     """A run source (:mod:`mmn.sources`): a world or RobotCar workspace folder, or a preset and
-    seed (the world generated in ``mmn.utils.data_root()`` if missing).
+    seed (the world generated in ``mmn.utils.data_root()`` if missing, with progress bars unless
+    ``show_progress`` is False).
 
     Raises:
         MissingFileError: ``path`` is neither a world nor a RobotCar workspace.
@@ -35,7 +36,7 @@ def resolve_world(path=None, preset: str | None = None, seed: int = 0):
     if preset is None:
         raise ConfigError("give a world folder (--world), RobotCar runs (--runs), or --world-preset "
                           "(and --world-seed)")
-    return W.ensure_world(preset, seed=seed)
+    return W.ensure_world(preset, seed=seed, show_progress=show_progress)
 
 
 def add_input_arguments(parser, *, dataset: bool = True, checkpoint: bool = True,
@@ -105,9 +106,9 @@ def folder_of(args) -> Path | None:
     return given[0] if given else None
 
 
-def world_from_args(args):
+def world_from_args(args, show_progress: bool | None = None):
     """The run source that :func:`add_input_arguments`' options name (see :func:`resolve_world`)."""
-    return resolve_world(folder_of(args), args.world_preset, args.world_seed)
+    return resolve_world(folder_of(args), args.world_preset, args.world_seed, show_progress=show_progress)
 
 
 def limit_threads(max_threads: int = MAX_THREADS) -> int:

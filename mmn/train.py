@@ -10,7 +10,8 @@ What a step does: a batch of triplets (anchor patch, positive volume, negative v
 the vertical z axis in [0, 2 pi) and Gaussian jitter sigma = 1 cm clipped at 5 cm, batch-level torch
 ops, seeded); the soft-margin triplet loss (alpha = 5) on L2 descriptors, with the sampled or, with
 ``--hard-negatives``, the in-batch hardest negatives, or with ``--all-negatives`` every in-batch volume
-of another keypoint (B - 1 negatives per anchor); Adam (beta 0.9, 0.999). After every
+of another keypoint (B - 1 negatives per anchor); Adam (beta 0.9, 0.999). ``--extra-dataset`` adds
+other worlds' training splits to ``--dataset``'s (``mmn.dataset.ConcatTripletDataset``). After every
 ``--val-every`` epochs: recall@1 and @5 of each validation patch among all volumes of its submap
 (``mmn.retrieval.recall_at_k``), with chance beside it.
 
@@ -61,7 +62,7 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, DistributedSampler
 
 from . import __version__, configs, network
-from .dataset import DatasetInfo, RetrievalSet, select_units, TripletDataset
+from .dataset import ConcatTripletDataset, DatasetInfo, RetrievalSet, select_units, TripletDataset
 from .errors import ConfigError, MissingFileError, MMNWarning
 from .configs import Config
 from .checkpoint import (CHECKPOINT_FORMAT, export_checkpoint, file_sha256, held_out_metrics,
@@ -98,6 +99,7 @@ class TrainConfig(Config):
     """A training run. ``None`` fields take the preset's value (:data:`TRAINING_DEFAULTS`)."""
 
     data: str = "synthetic:2000"          # a dataset folder (mmn.dataset) or "synthetic:N"
+    extra_data: tuple = ()                # more dataset folders whose training splits join data's
     out: str = "runs/matchnet"
     preset: str = "cpu"                   # model preset (mmn.network.PRESETS) and its training defaults
     descriptor_dim: int | None = None     # override D of the preset
@@ -127,6 +129,9 @@ class TrainConfig(Config):
     progress: bool = True
 
     def validate(self):
+        self.extra_data = tuple(str(d) for d in self.extra_data)   # a JSON list or CLI list compares as a tuple
+        if self.extra_data and str(self.data).startswith("synthetic"):
+            raise ConfigError("--extra-dataset joins dataset folders; it does not go with synthetic data")
         if self.precision not in PRECISIONS:
             raise ConfigError(f"unknown precision {self.precision!r}; choose from {PRECISIONS}")
         if self.preset not in TRAINING_DEFAULTS:
@@ -171,7 +176,10 @@ class TrainConfig(Config):
             if value == getattr(defaults, f.name):
                 continue
             flag = "--" + f.name.replace("_", "-")
-            if isinstance(value, bool):
+            if f.name == "extra_data":
+                for folder in value:
+                    args += ["--extra-dataset", folder]
+            elif isinstance(value, bool):
                 args += [flag] if value else ([f"--no-{f.name.replace('_', '-')}"] if f.name == "augment" else [])
             else:
                 args += [flag, str(value)]
@@ -202,7 +210,12 @@ class TrainResult:
 
 
 def open_datasets(config: TrainConfig, num_points: int, with_val: bool = True):
-    """(training TripletDataset, validation RetrievalSet or None) for ``config.data``."""
+    """(training set, validation RetrievalSet or None) for ``config.data``.
+
+    The training set is ``config.data``'s training split, a ``TripletDataset``; with
+    ``config.extra_data``, a ``ConcatTripletDataset`` of it and each extra folder's training split
+    (the same place and traversal subsets drawn in each). Validation is ``config.data``'s alone.
+    """
     spec = str(config.data)
     if spec.startswith("synthetic"):
         try:
@@ -211,16 +224,19 @@ def open_datasets(config: TrainConfig, num_points: int, with_val: bool = True):
             raise ConfigError(f"--data synthetic:N expects an integer N, got {spec!r}") from None
         train_set = SyntheticTriplets(n, num_points=num_points, seed=config.seed)
         return train_set, (SyntheticRetrievalSet(num_points=num_points) if with_val else None)
-    root = Path(spec)
-    if not root.exists():
-        raise MissingFileError("dataset folder not found (build it with 'python -m mmn dataset')", root)
-    units = None
-    if config.train_places is not None or config.train_traversals is not None:
-        units = select_units(DatasetInfo(root), "train", places=config.train_places,
-                             traversals=config.train_traversals, seed=config.seed)
-    train_set = TripletDataset(root, split="train", num_points=num_points, units=units,
-                               exclude_false_negatives=config.exclude_false_negatives, seed=config.seed)
-    val_set = RetrievalSet(root, split=config.val_split, num_points=num_points) if with_val else None
+    roots = [Path(spec)] + [Path(d) for d in config.extra_data]
+    parts = []
+    for root in roots:
+        if not root.exists():
+            raise MissingFileError("dataset folder not found (build it with 'python -m mmn dataset')", root)
+        units = None
+        if config.train_places is not None or config.train_traversals is not None:
+            units = select_units(DatasetInfo(root), "train", places=config.train_places,
+                                 traversals=config.train_traversals, seed=config.seed)
+        parts.append(TripletDataset(root, split="train", num_points=num_points, units=units,
+                                    exclude_false_negatives=config.exclude_false_negatives, seed=config.seed))
+    train_set = parts[0] if len(parts) == 1 else ConcatTripletDataset(parts)
+    val_set = RetrievalSet(roots[0], split=config.val_split, num_points=num_points) if with_val else None
     return train_set, val_set
 
 
@@ -979,6 +995,9 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--dataset", dest="data", default="synthetic:2000",
                    help="dataset folder written by 'python -m mmn dataset', or synthetic:N")
     p.add_argument("--data", dest="data", help=argparse.SUPPRESS)   # the flag's name before --dataset
+    p.add_argument("--extra-dataset", dest="extra_data", action="append", default=[], metavar="FOLDER",
+                   help="another dataset folder whose training split joins --dataset's (e.g. another "
+                        "world's); repeatable; validation stays on --dataset's")
     p.add_argument("--model-preset", default="cpu", choices=configs.names("train"), dest="preset",
                    help="model + training preset")
     p.add_argument("--preset", dest="preset", choices=configs.names("train"),

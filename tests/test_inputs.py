@@ -30,6 +30,28 @@ def test_resolve_world_and_dataset_from_folders(tmp_path_factory, tmp_path):
         inputs.resolve_world()
 
 
+
+def test_dataset_no_progress_reaches_the_world_it_generates(monkeypatch):
+    """``python -m mmn dataset --world-preset P --no-progress`` generates a missing world without bars."""
+    from mmn.dataset import cli
+
+    asked = {}
+
+    class Stop(Exception):
+        pass
+
+    def ensure_world(preset, seed=0, **kwargs):
+        asked.update(kwargs, preset=preset, seed=seed)
+        raise Stop
+
+    monkeypatch.setattr(inputs.W, "ensure_world", ensure_world)
+    with pytest.raises(Stop):
+        cli.main(["--world-preset", "tiny", "--world-seed", "3", "--no-progress"])
+    assert asked == {"preset": "tiny", "seed": 3, "show_progress": False}
+    with pytest.raises(Stop):
+        cli.main(["--world-preset", "tiny"])
+    assert asked["show_progress"] is None                      # the default: bars unless MMN_PROGRESS=0
+
 def test_limit_threads():
     n = torch.get_num_threads()
     try:

@@ -51,8 +51,15 @@ def _run(out, dataset=None, val_set=None, **kw):
 
 @pytest.fixture(scope="session")
 def base_run(tmp_path_factory):
-    """Two epochs of 4 steps of the tiny preset, validated each epoch."""
-    return _run(tmp_path_factory.mktemp("base"))
+    """Two epochs of 4 steps of the tiny preset, validated each epoch, on one thread like the tests
+    that compare with it (a session fixture is set up before the module's ``_one_thread``, so it sets
+    the thread count itself: with ``-k`` it may be the first thing the module runs)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _run(tmp_path_factory.mktemp("base"))
+    finally:
+        torch.set_num_threads(n)
 
 
 # ------------------------------------------------------------------------------------- synthetic data
@@ -657,3 +664,47 @@ def test_training_subsets_by_place_and_traversal(tiny_world_dataset):
     assert "--train-places 0.5" in cfg.command_line()
     with pytest.raises(ConfigError):
         T.TrainConfig(train_places=2.0).resolved()
+
+
+def test_extra_datasets_join_the_training_split(tiny_world_dataset, tmp_path):
+    """--extra-dataset: other worlds' training splits join --dataset's; each item is its part's own
+    item (negative drawn by that part's rule), volume ids stay distinct across parts, validation is
+    the first folder's, and the run records (and a resume checks) the folders."""
+    from mmn.dataset import ConcatTripletDataset, TripletDataset
+
+    copy = tmp_path / "other-world"          # a second world: the same files under another name
+    os.symlink(tiny_world_dataset, copy)
+    cfg = _config(tmp_path / "unused", data=str(tiny_world_dataset), extra_data=[str(copy)]).resolved()
+    assert cfg.extra_data == (str(copy),)
+    train_set, val_set = T.open_datasets(cfg, num_points=64, with_val=True)
+    one = TripletDataset(tiny_world_dataset, split="train", num_points=64, seed=cfg.seed)
+    assert isinstance(train_set, ConcatTripletDataset) and len(train_set) == 2 * len(one)
+    assert val_set.root == Path(tiny_world_dataset)          # validation: the first folder's, not the copy's
+    n_vol = len(one.volumes_table)
+    train_set.set_epoch(3)
+    one.set_epoch(3)
+    for i in (0, len(one) - 1, len(one), 2 * len(one) - 1):
+        got, ref = train_set[i], one[i % len(one)]
+        assert torch.equal(got["anchor"], ref["anchor"]) and torch.equal(got["negative"], ref["negative"])
+        offset = n_vol * (i // len(one))
+        assert got["volume_id"] == ref["volume_id"] + offset
+        assert got["neg_volume_id"] == ref["neg_volume_id"] + offset
+    with pytest.raises(IndexError):
+        train_set[2 * len(one)]
+    assert f"--extra-dataset {copy}" in cfg.command_line()
+    # a short run on both, recorded; a resume with other folders is refused
+    res = T.train(_config(tmp_path / "run", data=str(tiny_world_dataset), extra_data=[str(copy)],
+                          max_steps=1, val_every=0))
+    record = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert record["train"]["extra_data"] == [str(copy)] and "--extra-dataset" in record["command"]
+    assert len(res.steps["step"]) == 1
+    with pytest.raises(ConfigError, match="extra_data"):
+        T.train(_config(tmp_path / "run", data=str(tiny_world_dataset), max_steps=2, val_every=0, resume=True))
+    T.train(_config(tmp_path / "run", data=str(tiny_world_dataset), extra_data=(str(copy),), max_steps=2,
+                    val_every=0, resume=True))
+    # parts that do not fit together are refused, naming the folder
+    short = TripletDataset(tiny_world_dataset, split="train", num_points=32)
+    with pytest.raises(ConfigError, match="num_points"):
+        ConcatTripletDataset([one, short])
+    with pytest.raises(ConfigError, match="synthetic"):
+        T.TrainConfig(extra_data=[str(copy)])

@@ -45,7 +45,8 @@ image on demand (optionally cached under ``DATASET/cache``).
 
 **Loaders** (never read everything into memory: shards are opened with ``mmap_mode="r"``):
 :class:`TripletDataset` (anchor patch, positive volume, negative volume) for training with the
-authors' negative sampling, :class:`RetrievalSet` (all volumes of each submap) for validation, and
+authors' negative sampling (:class:`ConcatTripletDataset` joins the training splits of several worlds),
+:class:`RetrievalSet` (all volumes of each submap) for validation, and
 :func:`load_test_queries` for localisation.
 
 **Volumes with fewer points.** Stored volumes hold up to 1024 points. Asking a loader for
@@ -63,7 +64,7 @@ The parts:
 * :mod:`~mmn.dataset.cli` the command line (:func:`main`; ``python -m mmn.dataset``).
 """
 
-from .reader import (_load_npy, DatasetInfo, FORMAT, resample_volume, RetrievalSet, SCHEMA, select_units,
+from .reader import (_load_npy, ConcatTripletDataset, DatasetInfo, FORMAT, resample_volume, RetrievalSet, SCHEMA, select_units,
                      TEST_FILES, TripletDataset, unit_places, UNIT_FILES)
 from .queries import load_test_queries, TestQuery
 from .figures import find_examples, plot_examples, plot_precision, plot_statistics
@@ -73,7 +74,7 @@ from .cli import main
 
 __all__ = [
     # reader
-    "FORMAT", "UNIT_FILES", "TEST_FILES", "SCHEMA", "DatasetInfo", "resample_volume", "TripletDataset",
+    "FORMAT", "UNIT_FILES", "TEST_FILES", "SCHEMA", "ConcatTripletDataset", "DatasetInfo", "resample_volume", "TripletDataset",
     "RetrievalSet", "unit_places", "select_units",
     # queries
     "TestQuery", "load_test_queries",

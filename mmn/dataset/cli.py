@@ -48,7 +48,7 @@ def main(argv=None, prog=None) -> int:
         if a.suppression_3d < 0:
             p.error("--suppression-3d must be >= 0")
         overrides["suppression_3d_m"] = a.suppression_3d or None
-    world = world_from_args(a)
+    world = world_from_args(a, show_progress=False if a.no_progress else None)   # a world made here too
     res = build_dataset(world.path, a.out, conf=a.mining_preset, workers=a.workers, overwrite=a.overwrite,
                         show_progress=False if a.no_progress else None, held_out_only=a.held_out_only,
                         scheduler=a.scheduler, **overrides)

@@ -417,6 +417,65 @@ class TripletDataset:
                 "volume_id": v, "neg_volume_id": n}
 
 
+class ConcatTripletDataset:
+    """Several :class:`TripletDataset` as one training set: the training splits of several worlds.
+
+    Item ``i`` is item ``i - start[k]`` of part ``k``; its negative is drawn by part ``k``'s own rule,
+    so it comes from the same world. Volume ids are offset per part (``volume_id`` and
+    ``neg_volume_id`` stay unique across worlds), so in-batch losses never take a volume of one world
+    for the same keypoint as one of another.
+
+    Args:
+        parts: the datasets, each with the same ``num_points`` and patch size.
+
+    Example:
+        >>> both = ConcatTripletDataset([TripletDataset(a), TripletDataset(b)])   # doctest: +SKIP
+        >>> len(both) == len(both.parts[0]) + len(both.parts[1])                 # doctest: +SKIP
+        True
+    """
+
+    def __init__(self, parts):
+        self.parts = list(parts)
+        if not self.parts:
+            raise ConfigError("ConcatTripletDataset needs at least one dataset")
+        first = self.parts[0]
+        for part in self.parts[1:]:
+            if part.num_points != first.num_points:
+                raise ConfigError(f"num_points {part.num_points} differs from {first.num_points} of "
+                                  f"{first.root}", part.root)
+            if part.info.meta["patch_size"] != first.info.meta["patch_size"]:
+                raise DataFormatError(f"patch size {part.info.meta['patch_size']} differs from "
+                                      f"{first.info.meta['patch_size']} of {first.root}", part.root)
+        self.num_points = first.num_points
+        self.start = np.cumsum([0] + [len(q) for q in self.parts]).astype(np.int64)
+        self.volume_start = np.cumsum([0] + [len(q.volumes_table) for q in self.parts]).astype(np.int64)
+
+    @property
+    def roots(self) -> list[Path]:
+        return [q.root for q in self.parts]
+
+    def set_epoch(self, epoch: int) -> None:
+        for part in self.parts:
+            part.set_epoch(epoch)
+
+    def __len__(self) -> int:
+        return int(self.start[-1])
+
+    def locate(self, i: int) -> tuple[int, int]:
+        """(part, item within the part) of item ``i``."""
+        i = int(i)
+        if not 0 <= i < len(self):
+            raise IndexError(i)
+        k = int(np.searchsorted(self.start, i, side="right") - 1)
+        return k, i - int(self.start[k])
+
+    def __getitem__(self, i: int) -> dict:
+        k, j = self.locate(i)
+        item = self.parts[k][j]
+        offset = int(self.volume_start[k])
+        return {**item, "volume_id": item["volume_id"] + offset, "neg_volume_id": item["neg_volume_id"] + offset}
+
+
 class RetrievalSet:
     """Validation / test retrieval: per submap, its mined patches and all its volumes.
 
