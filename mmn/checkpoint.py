@@ -101,10 +101,11 @@ def load_model_state(model: MatchNet, ckpt: dict | str | os.PathLike) -> MatchNe
 
 
 #: The checkpoint shipped with the kit (trained by ``python -m mmn train`` on the large world, then
-#: fine-tuned with ``--init`` on the small world's training split, and measured on the small world's
-#: held-out traversal; the commands, seeds and metrics are recorded inside it and in
-#: ``data/checkpoints/README.md``). ``matchnet_large.pt`` beside it is its starting point.
-SHIPPED_CHECKPOINT = Path(__file__).resolve().parent.parent / "data" / "checkpoints" / "matchnet_large_ft_small.pt"
+#: fine-tuned with ``--init`` on the training splits of the small world and of four other small
+#: cities, ``--extra-dataset``, and measured on the small world's held-out traversal; the commands,
+#: seeds and metrics are recorded inside it and in ``data/checkpoints/README.md``).
+#: ``matchnet_large.pt`` beside it is its starting point.
+SHIPPED_CHECKPOINT = Path(__file__).resolve().parent.parent / "data" / "checkpoints" / "matchnet_large_ft_cities.pt"
 
 
 def default_checkpoint() -> Path | None:
