@@ -450,10 +450,6 @@ class ConcatTripletDataset:
         self.start = np.cumsum([0] + [len(q) for q in self.parts]).astype(np.int64)
         self.volume_start = np.cumsum([0] + [len(q.volumes_table) for q in self.parts]).astype(np.int64)
 
-    @property
-    def roots(self) -> list[Path]:
-        return [q.root for q in self.parts]
-
     def set_epoch(self, epoch: int) -> None:
         for part in self.parts:
             part.set_epoch(epoch)
